@@ -1,0 +1,165 @@
+"""Appearance: pixels of a limb rectangle, colour histograms and the Bhattacharyya coefficient.
+
+Everything here is written for one region (one particle's rectangle); callers `vmap` it over
+particles and views. Pixel coordinates follow OpenCV: the centre of pixel (i, j) is (j, i).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Bool, Float, UInt8
+
+# Histogram values live in [0, 256): channel value c falls in bin floor(c * bins / 256).
+_RANGE = 256.0
+
+
+def rectangle_points(
+    start: Float[Array, " 2"],
+    end: Float[Array, " 2"],
+    *,
+    height: float,
+    n_along: int,
+    n_across: int,
+) -> tuple[Float[Array, "samples 2"], Float[Array, " samples"]]:
+    """Sample points and kernel weights of the limb rectangle from `start` to `end`.
+
+    The rectangle's length is the distance between the two projections and its height the
+    seed's ArmHeight. Samples sit at cell centres of an n_along x n_across grid; their weights
+    fall off across the limb (Epanechnikov), the region-based weighted histogram's kernel.
+    """
+    d = end - start
+    length = jnp.sqrt(jnp.sum(d * d) + 1e-12)
+    u = jnp.where(length > 1e-3, d / length, jnp.array([1.0, 0.0], d.dtype))
+    n = jnp.stack([-u[1], u[0]])
+    a = (jnp.arange(n_along, dtype=d.dtype) + 0.5) / n_along
+    b = (jnp.arange(n_across, dtype=d.dtype) + 0.5) / n_across - 0.5
+    pts = start + a[:, None, None] * d + (height * b)[None, :, None] * n
+    w = jnp.broadcast_to(1.0 - (2.0 * b) ** 2 + 1.0 / n_across, (n_along, n_across))
+    return pts.reshape(-1, 2), w.reshape(-1)
+
+
+def square_points(
+    centre: Float[Array, " 2"], *, side: float, n: int
+) -> tuple[Float[Array, "samples 2"], Float[Array, " samples"]]:
+    """Sample points of an axis-aligned square around `centre`, weights peaked at the centre."""
+    g = (jnp.arange(n, dtype=centre.dtype) + 0.5) / n - 0.5
+    gx, gy = jnp.meshgrid(g, g)
+    pts = centre + side * jnp.stack([gx.reshape(-1), gy.reshape(-1)], -1)
+    w = (1.0 - (2.0 * gx) ** 2 + 1.0 / n) * (1.0 - (2.0 * gy) ** 2 + 1.0 / n)
+    return pts, w.reshape(-1)
+
+
+def sample_image(
+    image: UInt8[Array, "height width 3"],
+    size: Float[Array, " 2"],
+    points: Float[Array, "samples 2"],
+    *,
+    interpolation: str = "bilinear",
+) -> tuple[Float[Array, "samples 3"], Bool[Array, " samples"]]:
+    """Colours (float32, 0..255) of `image` at sub-pixel `points`, and which are inside.
+
+    `size` is (width, height) of the view's valid area: a padded frame of a smaller view is
+    sampled only within its own image.
+    """
+    w, h = size[0], size[1]
+    x, y = points[:, 0], points[:, 1]
+    inside = (x >= 0.0) & (y >= 0.0) & (x <= w - 1.0) & (y <= h - 1.0)
+    x = jnp.clip(x, 0.0, w - 1.0)
+    y = jnp.clip(y, 0.0, h - 1.0)
+    width = image.shape[1]
+    flat = image.reshape(-1, 3)
+    if interpolation == "nearest":
+        idx = jnp.round(y).astype(jnp.int32) * width + jnp.round(x).astype(jnp.int32)
+        return flat[idx].astype(jnp.float32), inside
+    x0f, y0f = jnp.floor(x), jnp.floor(y)
+    fx, fy = (x - x0f)[:, None], (y - y0f)[:, None]
+    x0 = x0f.astype(jnp.int32)
+    y0 = y0f.astype(jnp.int32)
+    # The +1 neighbour is clamped inside the view; its weight is 0 on the last row/column.
+    x1 = jnp.minimum(x0 + 1, (w - 1.0).astype(jnp.int32))
+    y1 = jnp.minimum(y0 + 1, (h - 1.0).astype(jnp.int32))
+    # One fused gather of the four neighbours.
+    idx = jnp.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1])
+    c = flat[idx].astype(jnp.float32)
+    top = c[0] * (1.0 - fx) + c[1] * fx
+    bottom = c[2] * (1.0 - fx) + c[3] * fx
+    return top * (1.0 - fy) + bottom * fy, inside
+
+
+def _normalise(hist: Float[Array, " bins"]) -> Float[Array, " bins"]:
+    total = jnp.sum(hist)
+    return hist / jnp.where(total > 0, total, 1.0)
+
+
+def bin_index(colours: Float[Array, "samples 3"], bins: int) -> jax.Array:
+    """Joint RGB bin of each colour: r * bins^2 + g * bins + b."""
+    per = jnp.clip(jnp.floor(colours * (bins / _RANGE)), 0, bins - 1).astype(jnp.int32)
+    return (per[:, 0] * bins + per[:, 1]) * bins + per[:, 2]
+
+
+def hard_histogram(
+    colours: Float[Array, "samples 3"], weights: Float[Array, " samples"], bins: int
+) -> Float[Array, " cells"]:
+    """Weighted joint RGB histogram with bins^3 cells, normalised to sum 1 (0 if empty)."""
+    hist = jnp.zeros(bins**3, weights.dtype).at[bin_index(colours, bins)].add(weights)
+    return _normalise(hist)
+
+
+def soft_assignment(
+    values: Float[Array, " samples"], bins: int, bandwidth: float
+) -> Float[Array, "samples bins"]:
+    """Share of each value in each bin under a Gaussian kernel of std `bandwidth` bins.
+
+    The share is the kernel's mass inside the bin, so the shares sum to 1 and tend to the
+    hard indicator as the bandwidth shrinks. Smooth in the value, so histograms built from
+    it have gradients with respect to the sampled positions.
+    """
+    width = _RANGE / bins
+    inner = jnp.arange(1, bins, dtype=values.dtype) * width
+    cdf = jax.scipy.special.ndtr((inner[None, :] - values[:, None]) / (bandwidth * width))
+    ones = jnp.ones_like(values)[:, None]
+    cdf = jnp.concatenate([jnp.zeros_like(ones), cdf, ones], axis=1)
+    return cdf[:, 1:] - cdf[:, :-1]
+
+
+def soft_histogram(
+    colours: Float[Array, "samples 3"],
+    weights: Float[Array, " samples"],
+    bins: int,
+    bandwidth: float,
+) -> Float[Array, " cells"]:
+    """Differentiable joint RGB histogram (kernel-weighted bins), normalised to sum 1."""
+    r = soft_assignment(colours[:, 0], bins, bandwidth)
+    g = soft_assignment(colours[:, 1], bins, bandwidth)
+    b = soft_assignment(colours[:, 2], bins, bandwidth)
+    hist = jnp.einsum("s,si,sj,sk->ijk", weights, r, g, b, precision=lax.Precision.HIGHEST)
+    return _normalise(hist.reshape(-1))
+
+
+def bhattacharyya(p: Float[Array, " cells"], q: Float[Array, " cells"]) -> Float[Array, ""]:
+    """Bhattacharyya coefficient sum_b sqrt(p_b q_b): 1 for identical histograms, 0 disjoint."""
+    # sqrt has an infinite derivative at 0; empty cells contribute nothing either way.
+    pq = p * q
+    safe = pq > 0
+    return jnp.clip(jnp.sum(jnp.where(safe, jnp.sqrt(jnp.where(safe, pq, 1.0)), 0.0)), 0.0, 1.0)
+
+
+def region_histogram(
+    image: UInt8[Array, "height width 3"],
+    size: Float[Array, " 2"],
+    points: Float[Array, "samples 2"],
+    weights: Float[Array, " samples"],
+    *,
+    bins: int,
+    kind: str = "hard",
+    bandwidth: float = 0.5,
+    interpolation: str = "bilinear",
+) -> Float[Array, " cells"]:
+    """Histogram of the pixels at `points` (samples outside the view get no weight)."""
+    colours, inside = sample_image(image, size, points, interpolation=interpolation)
+    weights = jnp.where(inside, weights, 0.0)
+    if kind == "soft":
+        return soft_histogram(colours, weights, bins, bandwidth)
+    return hard_histogram(colours, weights, bins)

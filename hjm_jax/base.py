@@ -1,0 +1,153 @@
+"""What both filters share: the chain-model interface, carried state, diagnostics, the scan.
+
+A `ChainModel` is the swappable part (dynamics + likelihood) of a kinematic chain whose
+tracked joints are listed top-down. The HJM filter asks it for one joint's factor at a time;
+the naive filter asks it for the whole chain's likelihood. The arm model is one; a
+linear-Gaussian toy in the tests is another, run through the same filters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .resampling import RESAMPLERS
+
+# Log-likelihoods are clipped to +-this, and NaN is read as the lowest value, so one broken
+# particle (or a whole frame of them) can never turn the weights into NaN.
+LOG_LIKELIHOOD_BOUND = 1e6
+
+
+class ChainModel(NamedTuple):
+    """Dynamics and likelihood of a chain of K tracked joints (D-dimensional states).
+
+    Attributes:
+        parents: static parent index of each tracked joint, -1 for a chain root.
+        init_dynamics: (K, D) initial estimates -> dynamics state.
+        update_dynamics: (dynamics, (K, D) estimates) -> dynamics, after each frame.
+        propose: (key, j, x_prev (P, D), parent_prev, parent_now, dynamics) -> (P, D) particles
+            of joint j; parent_prev/parent_now are (P, D) positions of each particle's parent
+            at the previous and this frame, or None for a chain root.
+        log_likelihood: (j, x (P, D), parent_now, dynamics, obs) -> (P,), joint j's factor
+            given its parent, eqs. (4)-(6).
+        joint_log_likelihood: ((P, K, D) whole-chain particles, dynamics, obs) -> (P,).
+        estimate: (j, weighted mean (D,), parent estimate (D,) or None) -> (D,), eq. (10).
+        lost_below: per joint, a best log-likelihood below this flags the joint lost (HJM).
+        joint_lost_below: the same for the whole chain's likelihood (naive).
+    """
+
+    parents: tuple[int, ...]
+    init_dynamics: Callable[..., Any]
+    update_dynamics: Callable[..., Any]
+    propose: Callable[..., Array]
+    log_likelihood: Callable[..., Array]
+    joint_log_likelihood: Callable[..., Array]
+    estimate: Callable[..., Array]
+    lost_below: tuple[float, ...]
+    joint_lost_below: float
+
+
+class FilterState(NamedTuple):
+    """Carried by the scan. HJM: particles (K, N, D); naive: (N^K, K, D)."""
+
+    particles: Float[Array, "..."]
+    log_weights: Float[Array, "..."]
+    estimates: Float[Array, "joints dim"]
+    dynamics: Any
+
+
+class StepInfo(NamedTuple):
+    """Per-frame diagnostics, stacked by the scan, never carried.
+
+    Per tracked joint (the naive filter's one particle set reports the same numbers for all):
+    effective sample size, log evidence log p(z_t | z_<t) of the joint's factor, the best
+    particle's log-likelihood, and whether the joint is flagged lost.
+    """
+
+    ess: Float[Array, " joints"]
+    log_evidence: Float[Array, " joints"]
+    max_log_likelihood: Float[Array, " joints"]
+    lost: Bool[Array, " joints"]
+
+
+class Filter(NamedTuple):
+    """`init(key, estimates) -> state`; `step(key, state, obs) -> (state, info)`."""
+
+    init: Callable[[PRNGKeyArray, Array], FilterState]
+    step: Callable[[PRNGKeyArray, FilterState, Any], tuple[FilterState, StepInfo]]
+
+
+def safe_log_likelihood(ll: Float[Array, " particles"]) -> Float[Array, " particles"]:
+    """Finite log-likelihoods: NaN and -inf become the lowest bound."""
+    ll = jnp.nan_to_num(ll, nan=-LOG_LIKELIHOOD_BOUND, neginf=-LOG_LIKELIHOOD_BOUND)
+    return jnp.clip(ll, -LOG_LIKELIHOOD_BOUND, LOG_LIKELIHOOD_BOUND)
+
+
+def effective_sample_size(log_weights: Float[Array, " particles"]) -> Float[Array, ""]:
+    """1 / sum(w^2) of normalised log-weights."""
+    return jnp.exp(-jax.nn.logsumexp(2.0 * log_weights))
+
+
+def resample_particles(
+    key: PRNGKeyArray,
+    particles: Float[Array, "particles ..."],
+    log_weights: Float[Array, " particles"],
+    *,
+    resampler: str,
+    threshold: float,
+) -> tuple[Float[Array, "particles ..."], Float[Array, " particles"]]:
+    """Resample when ESS < threshold * N; return particles and their log-weights before the
+    new likelihood (uniform after resampling, carried over otherwise)."""
+    n = log_weights.shape[0]
+    idx = RESAMPLERS[resampler](key, jnp.exp(log_weights), n)
+    do = effective_sample_size(log_weights) < threshold * n
+    idx = jnp.where(do, idx, jnp.arange(n, dtype=idx.dtype))
+    base = jnp.where(do, jnp.full_like(log_weights, -jnp.log(float(n))), log_weights)
+    return particles[idx], base
+
+
+def reweight(
+    base_log_weights: Float[Array, " particles"], log_likelihood: Float[Array, " particles"]
+) -> tuple[Float[Array, " particles"], Float[Array, ""], Float[Array, ""]]:
+    """Eq. (6) in log space: (normalised log-weights, log evidence, ESS)."""
+    ll = safe_log_likelihood(log_likelihood)
+    unnormalised = base_log_weights + ll
+    log_evidence = jax.nn.logsumexp(unnormalised)
+    log_weights = unnormalised - log_evidence
+    return log_weights, log_evidence, effective_sample_size(log_weights)
+
+
+def weighted_mean(
+    log_weights: Float[Array, " particles"], particles: Float[Array, "particles ..."]
+) -> Float[Array, "..."]:
+    """Eq. (7)/(10): sum_k w_k x_k."""
+    return jnp.tensordot(jnp.exp(log_weights), particles, axes=1)
+
+
+def scan_frames(
+    step: Callable,
+    key: PRNGKeyArray,
+    state: FilterState,
+    observations: Any,
+    frame_indices: Int[Array, " frames"],
+    valid: Bool[Array, " frames"],
+) -> tuple[FilterState, tuple[Array, StepInfo]]:
+    """Run `step` over frames in one `lax.scan`; the key of frame t is `fold_in(key, t)`.
+
+    Frames with `valid` False (padding of the last chunk) leave the state untouched, so how a
+    video is cut into chunks never changes the result.
+    """
+
+    def _step(state, inputs):
+        """Filter one frame, or pass a padded one through."""
+        obs, t, ok = inputs
+        new_state, info = step(jax.random.fold_in(key, t), state, obs)
+        new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, state)
+        return new_state, (new_state.estimates, info)
+
+    return lax.scan(_step, state, (observations, frame_indices, valid))

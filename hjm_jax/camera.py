@@ -1,0 +1,46 @@
+"""The pinhole camera with OpenCV distortion and skew, for one point, in JAX.
+
+`project` takes one 3D point; callers `vmap` it over particles (and views). A camera is any
+pytree with the fields of `hjm_jax.calibration.Camera` holding arrays; the formula itself is
+`hjm_jax.calibration.project_points`, shared with the NumPy side.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from .calibration import Camera, project_points
+
+
+def to_device(camera: Camera) -> Camera:
+    """A Camera with float32 JAX arrays (width and height as float32 scalars)."""
+    return Camera(
+        K=jnp.asarray(np.asarray(camera.K), jnp.float32),
+        dist=jnp.asarray(np.asarray(camera.dist), jnp.float32),
+        R=jnp.asarray(np.asarray(camera.R), jnp.float32),
+        t=jnp.asarray(np.asarray(camera.t), jnp.float32),
+        width=jnp.asarray(camera.width, jnp.float32),
+        height=jnp.asarray(camera.height, jnp.float32),
+    )
+
+
+def stack(cameras: list[Camera]) -> Camera:
+    """Stack views into one Camera whose arrays have a leading view axis."""
+    devs = [to_device(c) for c in cameras]
+    return Camera(*(jnp.stack(field) for field in zip(*devs, strict=True)))
+
+
+def project(camera: Camera, point: Float[Array, " 3"]) -> tuple[Float[Array, " 2"], Bool[Array, ""]]:
+    """Project one world point to pixels, as cv2.projectPoints but honouring skew.
+
+    Args:
+        camera: one view (arrays without a view axis).
+        point: (3,) world position, mm.
+
+    Returns:
+        (uv, visible): pixel coordinates (2,), always finite, and whether the point is in
+        front of the camera within the distortion model's range.
+    """
+    return project_points(camera, point, xp=jnp)

@@ -1,0 +1,91 @@
+"""The HJM filter: one particle set per joint, filtered top-down given the parent, eqs. (3)-(10).
+
+Cost per frame is O(K N): joint i's N particles are scored given its parent's estimate only.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .base import (
+    ChainModel,
+    Filter,
+    FilterState,
+    StepInfo,
+    resample_particles,
+    safe_log_likelihood,
+    reweight,
+    weighted_mean,
+)
+
+
+def make_hjm_filter(
+    model: ChainModel,
+    *,
+    num_particles: int,
+    resampler: str = "systematic",
+    resample_threshold: float = 1.0,
+) -> Filter:
+    """Build the HJM filter over `model`'s chain with `num_particles` per joint.
+
+    The joints are unrolled at trace time, top-down; each frame they are resampled,
+    propagated, weighted and estimated one after another, so a child sees its parent's
+    estimate of the same frame (eq. 3).
+    """
+    parents = model.parents
+    num_joints = len(parents)
+
+    def init(key, estimates):
+        del key  # every particle starts at the given pose
+        particles = jnp.broadcast_to(estimates[:, None, :], (num_joints, num_particles, estimates.shape[-1]))
+        log_weights = jnp.full((num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype)
+        return FilterState(particles, log_weights, estimates, model.init_dynamics(estimates))
+
+    def step(key, state, obs):
+        keys = jax.random.split(key, num_joints)
+        particles, log_weights, estimates = [], [], []
+        ess, log_evidence, best = [], [], []
+        for j, parent in enumerate(parents):
+            resample_key, propose_key = jax.random.split(keys[j])
+            x, base = resample_particles(
+                resample_key,
+                state.particles[j],
+                state.log_weights[j],
+                resampler=resampler,
+                threshold=resample_threshold,
+            )
+            if parent >= 0:
+                parent_prev = jnp.broadcast_to(state.estimates[parent], x.shape)
+                parent_now = jnp.broadcast_to(estimates[parent], x.shape)
+            else:
+                parent_prev = parent_now = None
+            x = model.propose(propose_key, j, x, parent_prev, parent_now, state.dynamics)
+            ll = safe_log_likelihood(model.log_likelihood(j, x, parent_now, state.dynamics, obs))
+            logw, log_ev, ess_j = reweight(base, ll)
+            est = model.estimate(
+                j, weighted_mean(logw, x), estimates[parent] if parent >= 0 else None
+            )
+            particles.append(x)
+            log_weights.append(logw)
+            estimates.append(est)
+            ess.append(ess_j)
+            log_evidence.append(log_ev)
+            best.append(jnp.max(ll))
+        estimates = jnp.stack(estimates)
+        new_state = FilterState(
+            particles=jnp.stack(particles),
+            log_weights=jnp.stack(log_weights),
+            estimates=estimates,
+            dynamics=model.update_dynamics(state.dynamics, estimates),
+        )
+        best = jnp.stack(best)
+        info = StepInfo(
+            ess=jnp.stack(ess),
+            log_evidence=jnp.stack(log_evidence),
+            max_log_likelihood=best,
+            lost=best < jnp.asarray(model.lost_below, best.dtype),
+        )
+        return new_state, info
+
+    return Filter(init, step)

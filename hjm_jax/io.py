@@ -1,0 +1,168 @@
+"""Files: camera.json, init.json, joint CSVs, atomic writes. NumPy and the standard library only.
+
+Every reader validates what it reads and raises `InputError` with one line naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from .calibration import Camera, camera_from_dict
+from .errors import InputError
+from .kinematics import joint_names
+
+AXES = ("x", "y", "z")
+
+
+def natural_key(name: str) -> list:
+    """Sort key putting `2.png` before `10.png`."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
+
+
+def load_camera(path: str | os.PathLike) -> Camera:
+    """Read and validate a camera.json (SPEC's form)."""
+    return camera_from_dict(read_json(path), str(path))
+
+
+def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.ndarray:
+    """(3, 3) float64 pose from init.json's dict (or a (3, 3) array), validated."""
+    names = joint_names(arm)
+    if isinstance(data, dict):
+        missing = [n for n in names if n not in data]
+        if missing:
+            raise InputError(f"{where}: missing joint {missing[0]!r}")
+        rows = [data[n] for n in names]
+    else:
+        rows = data
+    try:
+        pose = np.asarray(rows, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: joint positions must be numbers") from None
+    if pose.shape != (3, 3):
+        raise InputError(f"{where}: need three joints of three coordinates (x, y, z) in mm")
+    if not np.all(np.isfinite(pose)):
+        raise InputError(f"{where}: a joint position is not finite")
+    for (a, b), bone in zip(((0, 1), (1, 2)), ("upper arm", "forearm"), strict=True):
+        if np.linalg.norm(pose[a] - pose[b]) < 1.0:
+            raise InputError(
+                f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)"
+            )
+    return pose
+
+
+def load_init(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
+    return pose_from_init(read_json(path), arm, str(path))
+
+
+def csv_header(arm: str = "right") -> list[str]:
+    return ["frame"] + [f"{n}_{a}" for n in joint_names(arm) for a in AXES]
+
+
+def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
+    """(T, 3, 3) joints from a track or truth CSV; rows must be frames 0, 1, 2, ..."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    want = csv_header(arm)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
+    if not rows:
+        raise InputError(f"{path}: empty file")
+    header = [h.strip() for h in rows[0]]
+    missing = [h for h in want if h not in header]
+    if missing:
+        raise InputError(f"{path}: header lacks column {missing[0]!r}")
+    cols = [header.index(h) for h in want]
+    out = np.empty((len(rows) - 1, 10))
+    for i, row in enumerate(rows[1:]):
+        line = i + 2
+        if len(row) < len(header):
+            raise InputError(f"{path}: line {line} has {len(row)} fields, expected {len(header)}")
+        for k, c in enumerate(cols):
+            try:
+                out[i, k] = float(row[c])
+            except ValueError:
+                raise InputError(f"{path}: line {line}: {want[k]} is not a number ({row[c]!r})") from None
+        if not np.all(np.isfinite(out[i])):
+            raise InputError(f"{path}: line {line} holds a non-finite value")
+        if out[i, 0] != i:
+            raise InputError(f"{path}: line {line} is frame {row[cols[0]].strip()}, expected frame {i}")
+    if out.shape[0] == 0:
+        raise InputError(f"{path}: no frames")
+    return out[:, 1:].reshape(-1, 3, 3)
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """Write to a temporary file beside `path`, renamed over it only on success."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"newline": "", "encoding": "utf-8"})) as f:
+            yield f
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+    """A temporary path beside `path` (for writers that take a file name), renamed on success."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix or path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def write_joint_csv(path: str | os.PathLike, joints: np.ndarray, arm: str = "right") -> None:
+    """Write (T, 3, 3) joints as SPEC's CSV, atomically."""
+    joints = np.asarray(joints, np.float64).reshape(-1, 9)
+    with atomic_output(path) as f:
+        f.write(",".join(csv_header(arm)) + "\n")
+        for t, row in enumerate(joints):
+            f.write(f"{t}," + ",".join(f"{v:.3f}" for v in row) + "\n")
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+    with atomic_output(path) as f:
+        json.dump(data, f, indent=1, allow_nan=False)
+        f.write("\n")
+
+
+def finite_or_none(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)

@@ -1,0 +1,238 @@
+"""The renderer behind `hjm synth`: a person drawn over a background through calibrated views.
+
+I/O-side NumPy/OpenCV, never imported by the jitted core. Each frame is drawn with an ideal
+pinhole camera (same focal length, no skew, no distortion) on a canvas large enough to cover
+the real view, then resampled into the real camera's pixels with one `cv2.remap` whose map
+inverts skew and lens distortion exactly. So straight 3D edges stay straight where they
+should, and a joint lands where `cv2.projectPoints` (plus the skew term) says.
+
+Body parts are capsules (cylinders with round ends) painted far to near; sleeves carry a
+texture fixed to the limb and cylinder shading, so the arm's appearance moves with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._cv import cv2
+from .calibration import Camera
+
+# Body points a motion may give; the arm's three joints are always there.
+BODY_POINTS = (
+    "neck",
+    "head",
+    "pelvis",
+    "left_shoulder",
+    "left_elbow",
+    "left_wrist",
+    "left_hip",
+    "right_hip",
+)
+# (from, to, radius mm, texture) of every capsule; textures index `Look.textures`.
+LIMBS = (
+    ("pelvis", "neck", 150.0, 0),
+    ("right_hip", "left_hip", 120.0, 0),
+    ("right_shoulder", "left_shoulder", 70.0, 0),
+    ("neck", "head", 55.0, 3),
+    ("right_shoulder", "right_elbow", 48.0, 1),
+    ("right_elbow", "right_wrist", 38.0, 2),
+    ("left_shoulder", "left_elbow", 48.0, 1),
+    ("left_elbow", "left_wrist", 38.0, 2),
+)
+HEAD_RADIUS = 105.0
+HAND_RADIUS = 45.0
+
+
+def complete_body(points: dict[str, np.ndarray], arm: str = "right") -> dict[str, np.ndarray]:
+    """Fill in missing body points (T, 3) from the arm, for a person facing -y, +z up.
+
+    The arm given is `arm`; the other side is mirrored across the body's midline.
+    """
+    out = dict(points)
+    side = -1.0 if arm == "right" else 1.0  # the given shoulder's x offset from the midline
+    s = out[f"{arm}_shoulder"]
+    other = "left" if arm == "right" else "right"
+    across = np.array([-side, 0.0, 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    neck = out.setdefault("neck", s + 180.0 * across + 40.0 * up)
+    out.setdefault(f"{other}_shoulder", s + 360.0 * across)
+    out.setdefault("head", neck + 230.0 * up)
+    pelvis = out.setdefault("pelvis", neck - 560.0 * up)
+    out.setdefault(f"{arm}_hip", pelvis - 120.0 * across)
+    out.setdefault(f"{other}_hip", pelvis + 120.0 * across)
+    os_ = out[f"{other}_shoulder"]
+    out.setdefault(f"{other}_elbow", os_ - 290.0 * up + 40.0 * across)
+    out.setdefault(f"{other}_wrist", out[f"{other}_elbow"] - 250.0 * up + 30.0 * np.array([0, -1.0, 0]))
+    return out
+
+
+@dataclass
+class Look:
+    """Colours and textures of the person: torso, upper sleeve, lower sleeve, head/skin."""
+
+    base: np.ndarray  # (4, 3) RGB float
+    stripe: np.ndarray  # (4, 3)
+    stripes: np.ndarray  # (4,) stripes per limb length
+    skin: np.ndarray  # (3,)
+
+    @staticmethod
+    def random(rng: np.random.Generator) -> Look:
+        base = rng.uniform(40, 220, (4, 3))
+        stripe = np.clip(base + rng.choice([-1, 1], (4, 1)) * rng.uniform(50, 110, (4, 3)), 0, 255)
+        skin = np.array([224.0, 172.0, 140.0]) * rng.uniform(0.6, 1.05)
+        base[3], stripe[3] = skin, skin * 0.9
+        return Look(base, stripe, rng.uniform(2.0, 6.0, 4), skin)
+
+
+def undistort_normalised(
+    xd: np.ndarray, yd: np.ndarray, dist: np.ndarray, iterations: int = 40
+) -> tuple[np.ndarray, np.ndarray]:
+    """Invert OpenCV's distortion on normalised coordinates by fixed-point iteration, as
+    cv2.undistortPoints does (written out because its signature differs across versions)."""
+    k1, k2, p1, p2, k3 = dist
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x, y = (xd - dx) / radial, (yd - dy) / radial
+    return x, y
+
+
+class ViewRenderer:
+    """Draws frames for one camera: the ideal canvas, its background and the remap."""
+
+    def __init__(self, camera: Camera, background: np.ndarray, margin: float = 0.15):
+        self.camera = camera
+        w, h = camera.size
+        K = np.asarray(camera.K, np.float64)
+        # Normalised undistorted coordinates of every output pixel: undo K (with skew), then
+        # invert the distortion with OpenCV's iterative solver.
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        yd = (v - K[1, 2]) / K[1, 1]
+        xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        und = np.stack(undistort_normalised(xd, yd, np.asarray(camera.dist, np.float64)), -1)
+        f = float(K[0, 0])
+        lo = und.reshape(-1, 2).min(0)
+        hi = und.reshape(-1, 2).max(0)
+        span = hi - lo
+        lo, hi = lo - margin * span, hi + margin * span
+        self.f = f
+        self.origin = -lo * f  # ideal pixel of the optical axis
+        self.canvas_size = (int(np.ceil((hi[0] - lo[0]) * f)) + 2, int(np.ceil((hi[1] - lo[1]) * f)) + 2)
+        self.map_x = (und[..., 0] * f + self.origin[0]).astype(np.float32)
+        self.map_y = (und[..., 1] * f + self.origin[1]).astype(np.float32)
+        cw, ch = self.canvas_size
+        self.background = cv2.resize(background, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
+        gy, gx = np.mgrid[0:ch, 0:cw]
+        self.grid_x = gx.astype(np.float32)
+        self.grid_y = gy.astype(np.float32)
+
+    def ideal(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ideal-canvas pixels (..., 2) and depths (...,) of world points (..., 3)."""
+        x_cam = points @ np.asarray(self.camera.R).T + np.asarray(self.camera.t)
+        z = np.maximum(x_cam[..., 2], 1.0)
+        return x_cam[..., :2] / z[..., None] * self.f + self.origin, x_cam[..., 2]
+
+    def _capsule(self, img, a, b, ra, rb, base, stripe, stripes, phase, shade_dir):
+        """Paint one capsule from a to b (canvas px) with radii ra, rb in place."""
+        lo = np.floor(np.minimum(a - max(ra, rb), b - max(ra, rb))).astype(int)
+        hi = np.ceil(np.maximum(a + max(ra, rb), b + max(ra, rb))).astype(int) + 1
+        cw, ch = self.canvas_size
+        x0, y0 = max(lo[0], 0), max(lo[1], 0)
+        x1, y1 = min(hi[0], cw), min(hi[1], ch)
+        if x0 >= x1 or y0 >= y1:
+            return
+        px = self.grid_x[y0:y1, x0:x1] - a[0]
+        py = self.grid_y[y0:y1, x0:x1] - a[1]
+        d = b - a
+        length2 = float(d @ d) + 1e-9
+        t = np.clip((px * d[0] + py * d[1]) / length2, 0.0, 1.0)
+        ex, ey = px - t * d[0], py - t * d[1]
+        dist = np.sqrt(ex * ex + ey * ey)
+        radius = ra + t * (rb - ra)
+        mask = dist <= radius
+        if not mask.any():
+            return
+        s = np.clip(dist / np.maximum(radius, 1e-6), 0.0, 1.0)
+        side = np.sign(ex * -d[1] + ey * d[0])
+        # Cylinder shading with light from one side, and a texture fixed to the limb:
+        # stripes along it, broken by a band pattern around it.
+        shade = 0.5 + 0.5 * np.sqrt(1.0 - s * s) * (0.85 + 0.15 * side * shade_dir)
+        stripe_on = (np.floor(t * stripes + phase + 0.3 * np.round(side * s * 2)) % 2) == 1
+        colour = np.where(stripe_on[..., None], stripe, base) * shade[..., None]
+        region = img[y0:y1, x0:x1]
+        region[mask] = colour[mask]
+
+    def draw(self, body: dict[str, np.ndarray], look: Look, gain: float = 1.0) -> np.ndarray:
+        """The ideal canvas of one frame: background and body, far to near, RGB float."""
+        img = self.background * gain
+        parts = []
+        for i, (p, q, radius, tex) in enumerate(LIMBS):
+            (a, b), (za, zb) = self.ideal(np.stack([body[p], body[q]]))
+            if min(za, zb) <= 10.0:
+                continue
+            parts.append(((za + zb) / 2, "limb", i, a, b, radius * self.f / za, radius * self.f / zb, tex))
+        for name, radius, tex in (("head", HEAD_RADIUS, 3), ("right_wrist", HAND_RADIUS, 3), ("left_wrist", HAND_RADIUS, 3)):
+            (c,), (z,) = self.ideal(body[name][None])
+            if z > 10.0:
+                r = radius * self.f / z
+                parts.append((z, "blob", 100 + len(parts), c, c, r, r, tex))
+        parts.sort(key=lambda item: -item[0])
+        for _, _, i, a, b, ra, rb, tex in parts:
+            self._capsule(img, a, b, ra, rb, look.base[tex] * gain, look.stripe[tex] * gain, look.stripes[tex], 0.37 * i, 1.0)
+        return img
+
+    def finish(self, canvas: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+        """Resample the ideal canvas into the real camera, add sensor noise, quantise."""
+        out = cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if noise > 0:
+            out = out + rng.normal(0.0, noise, out.shape).astype(np.float32)
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def procedural_background(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
+    """A cluttered, textured RGB uint8 background: gradients, blobs, boxes and fine texture."""
+    gy, gx = np.mgrid[0:height, 0:width].astype(np.float32)
+    c0, c1 = rng.uniform(40, 200, 3), rng.uniform(40, 200, 3)
+    ramp = (gx / width * 0.6 + gy / height * 0.4)[..., None]
+    img = c0 * (1 - ramp) + c1 * ramp
+    for _ in range(40):
+        colour = rng.uniform(0, 255, 3)
+        x, y = rng.uniform(0, width), rng.uniform(0, height)
+        sx, sy = rng.uniform(0.02, 0.15) * width, rng.uniform(0.02, 0.2) * height
+        if rng.random() < 0.5:
+            mask = (np.abs(gx - x) < sx) & (np.abs(gy - y) < sy)
+        else:
+            mask = ((gx - x) / sx) ** 2 + ((gy - y) / sy) ** 2 < 1
+        img[mask] = 0.35 * img[mask] + 0.65 * colour
+    fine = rng.normal(0, 1, (height // 4 + 1, width // 4 + 1, 3)).astype(np.float32)
+    fine = cv2.resize(fine, (width, height), interpolation=cv2.INTER_CUBIC)
+    img = img + 18.0 * fine
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def render_view(
+    camera: Camera,
+    body: dict[str, np.ndarray],
+    *,
+    background: np.ndarray,
+    look: Look,
+    rng: np.random.Generator,
+    noise: float = 3.0,
+    drift: float = 0.0,
+) -> np.ndarray:
+    """All frames (T, H, W, 3) uint8 RGB of one view of a body given as {point: (T, 3)}."""
+    view = ViewRenderer(camera, background)
+    num = next(iter(body.values())).shape[0]
+    w, h = camera.size
+    frames = np.empty((num, h, w, 3), np.uint8)
+    phase = rng.uniform(0, 2 * np.pi)
+    for t in range(num):
+        gain = 1.0 + drift * np.sin(2 * np.pi * t / max(num, 1) + phase)
+        canvas = view.draw({k: v[t] for k, v in body.items()}, look, gain)
+        frames[t] = view.finish(canvas, rng, noise)
+    return frames

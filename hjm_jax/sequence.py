@@ -1,0 +1,288 @@
+"""A sequence: views (frames read lazily), their cameras, the initial pose and optional truth.
+
+Frames come from a video, a folder of images or an in-memory array; all are served to the
+tracker in fixed-size chunks, so memory does not grow with the video's length.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._cv import cv2
+from .calibration import Camera, as_camera
+from .errors import InputError
+from .io import load_camera, load_init, natural_key, pose_from_init, read_joint_csv
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+VIDEO_NAMES = ("video.mp4", "video.avi", "video.mov", "video.mkv", "video.webm")
+
+
+class FrameSource:
+    """A view's frames: `num_frames`, `shape` (H, W) and `iter_frames()` of RGB uint8."""
+
+    name: str
+
+    @property
+    def num_frames(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        raise NotImplementedError
+
+    def iter_frames(self) -> Iterator[np.ndarray]:
+        raise NotImplementedError
+
+
+class ArrayFrames(FrameSource):
+    """Frames held in memory, (T, H, W, 3) uint8 RGB."""
+
+    def __init__(self, frames: Any, name: str = "frames"):
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
+            raise InputError(f"{name}: frames must be a (T, H, W, 3) array, got shape {list(frames.shape)}")
+        if frames.dtype != np.uint8:
+            raise InputError(f"{name}: frames must be uint8 RGB, got {frames.dtype}")
+        self.frames, self.name = frames, name
+
+    @property
+    def num_frames(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.frames.shape[1], self.frames.shape[2]
+
+    def iter_frames(self) -> Iterator[np.ndarray]:
+        yield from self.frames
+
+
+class VideoFrames(FrameSource):
+    """A video file read with OpenCV, frame by frame. Its length is counted once, by decoding."""
+
+    def __init__(self, path: Path):
+        self.path, self.name = Path(path), str(path)
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            if not cap.isOpened():
+                raise InputError(f"{self.path}: cannot open video (unknown format or codec)")
+            ok, frame = cap.read()
+            if not ok or frame is None:
+                raise InputError(f"{self.path}: video has no readable frames")
+            self._shape = frame.shape[:2]
+            count = 1
+            while cap.grab():
+                count += 1
+        finally:
+            cap.release()
+        self._count = count
+
+    @property
+    def num_frames(self) -> int:
+        return self._count
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._shape
+
+    def iter_frames(self) -> Iterator[np.ndarray]:
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            for t in range(self._count):
+                ok, frame = cap.read()
+                if not ok or frame is None:
+                    raise InputError(f"{self.path}: video ends early, at frame {t} of {self._count}")
+                if frame.shape[:2] != self._shape:
+                    raise InputError(f"{self.path}: frame {t} changes size")
+                yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        finally:
+            cap.release()
+
+
+def _read_image(path: Path) -> np.ndarray | None:
+    data = np.fromfile(str(path), np.uint8)
+    return cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+
+
+class FolderFrames(FrameSource):
+    """A folder of images in natural name order (`2.png` before `10.png`)."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.name = Path(folder), str(folder)
+        files = sorted((p for p in self.folder.iterdir() if not p.name.startswith(".")), key=lambda p: natural_key(p.name))
+        for p in files:
+            if p.is_dir() or p.suffix.lower() not in IMAGE_SUFFIXES:
+                raise InputError(f"{p}: not an image (frames/ must hold only images)")
+        if not files:
+            raise InputError(f"{self.folder}: no images")
+        self.files = files
+        first = _read_image(files[0])
+        if first is None:
+            raise InputError(f"{files[0]}: cannot read image")
+        self._shape = first.shape[:2]
+        for p in files[1:]:
+            # Header-only check of each image's size would need a decoder per format; decoding
+            # the whole folder once is what validation costs here.
+            img = _read_image(p)
+            if img is None:
+                raise InputError(f"{p}: cannot read image")
+            if img.shape[:2] != self._shape:
+                h, w = self._shape
+                raise InputError(f"{p}: size {img.shape[1]}x{img.shape[0]} differs from the first frame's {w}x{h}")
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.files)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._shape
+
+    def iter_frames(self) -> Iterator[np.ndarray]:
+        for p in self.files:
+            img = _read_image(p)
+            if img is None:
+                raise InputError(f"{p}: cannot read image")
+            yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class Sequence:
+    """Synchronised views of one arm: frames, cameras, initial pose (3, 3) mm, truth or None."""
+
+    views: list[FrameSource]
+    cameras: list[Camera]
+    init: np.ndarray
+    truth: np.ndarray | None = None
+    arm: str = "right"
+    name: str = "sequence"
+    path: Path | None = None
+    _checked: bool = field(default=False, repr=False)
+
+    def __post_init__(self):
+        if self.arm not in ("right", "left"):
+            raise InputError(f"arm: must be 'right' or 'left', got {self.arm!r}")
+        if not self.views:
+            raise InputError(f"{self.name}: no views")
+        if len(self.cameras) != len(self.views):
+            raise InputError(f"{self.name}: {len(self.views)} views but {len(self.cameras)} cameras")
+        counts = [v.num_frames for v in self.views]
+        if len(set(counts)) > 1:
+            detail = ", ".join(f"{v.name}: {c}" for v, c in zip(self.views, counts, strict=True))
+            raise InputError(f"{self.name}: views differ in length ({detail})")
+        for view, cam in zip(self.views, self.cameras, strict=True):
+            h, w = view.shape
+            if (w, h) != cam.size:
+                raise InputError(
+                    f"{view.name}: frames are {w}x{h} but the camera says {cam.size[0]}x{cam.size[1]}"
+                )
+        if self.truth is not None:
+            truth = np.asarray(self.truth, np.float64)
+            if truth.ndim != 3 or truth.shape[1:] != (3, 3):
+                raise InputError(f"{self.name}: truth must be (T, 3, 3), got shape {list(truth.shape)}")
+            if truth.shape[0] != counts[0]:
+                raise InputError(
+                    f"{self.name}: truth has {truth.shape[0]} frames but the video has {counts[0]}"
+                )
+            self.truth = truth
+
+    @classmethod
+    def from_arrays(
+        cls,
+        frames: Any,
+        cameras: Any,
+        init: Any,
+        truth: Any = None,
+        arm: str = "right",
+        name: str = "sequence",
+    ) -> Sequence:
+        """A sequence in memory: frames (T, H, W, 3) uint8 RGB or a list of such per view;
+        cameras a Camera (or camera.json dict) or a list per view; init (3, 3) mm or
+        init.json's dict; truth (T, 3, 3) mm or None."""
+        if isinstance(frames, (list, tuple)):
+            views = [ArrayFrames(f, f"{name} view {i}") for i, f in enumerate(frames)]
+        else:
+            views = [ArrayFrames(frames, name)]
+        if isinstance(cameras, (list, tuple)) and not isinstance(cameras, Camera):
+            cams = [as_camera(c, f"{name} camera {i}") for i, c in enumerate(cameras)]
+        else:
+            cams = [as_camera(cameras, f"{name} camera")]
+        pose = pose_from_init(init, arm, f"{name} init")
+        if truth is not None:
+            truth = np.asarray(truth, np.float64)
+            if not np.all(np.isfinite(truth)):
+                raise InputError(f"{name}: truth holds a non-finite value")
+        return cls(views, cams, pose, truth, arm, name)
+
+    @property
+    def num_frames(self) -> int:
+        return self.views[0].num_frames
+
+    @property
+    def num_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def padded_shape(self) -> tuple[int, int]:
+        """(H, W) holding every view: views are zero-padded to it, bottom and right."""
+        return max(v.shape[0] for v in self.views), max(v.shape[1] for v in self.views)
+
+    def iter_frames(self) -> Iterator[np.ndarray]:
+        """(V, H, W, 3) uint8 per frame, views padded to `padded_shape`."""
+        height, width = self.padded_shape
+        iters = [v.iter_frames() for v in self.views]
+        for frames in zip(*iters, strict=True):
+            out = np.zeros((len(frames), height, width, 3), np.uint8)
+            for i, f in enumerate(frames):
+                out[i, : f.shape[0], : f.shape[1]] = f
+            yield out
+
+
+def _frame_source(folder: Path) -> FrameSource:
+    videos = [folder / n for n in VIDEO_NAMES if (folder / n).exists()]
+    frames_dir = folder / "frames"
+    if videos and frames_dir.exists():
+        raise InputError(f"{folder}: holds both {videos[0].name} and frames/; keep one")
+    if len(videos) > 1:
+        raise InputError(f"{folder}: holds several videos ({videos[0].name}, {videos[1].name})")
+    if videos:
+        return VideoFrames(videos[0])
+    if frames_dir.is_dir():
+        return FolderFrames(frames_dir)
+    raise InputError(f"{folder}: no video.mp4 or frames/ folder")
+
+
+def is_sequence_folder(path: Path) -> bool:
+    return (Path(path) / "init.json").is_file()
+
+
+def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
+    """Load a SPEC sequence folder (single view at its top, or `cam0/`, `cam1/`, ...)."""
+    folder = Path(path)
+    if arm not in ("right", "left"):
+        raise InputError(f"arm: must be 'right' or 'left', got {arm!r}")
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder")
+    if not (folder / "init.json").is_file():
+        raise InputError(f"{folder}: no init.json (not a sequence folder)")
+    init = load_init(folder / "init.json", arm)
+    cams = sorted(
+        (p for p in folder.iterdir() if p.is_dir() and p.name.startswith("cam") and p.name[3:].isdigit()),
+        key=lambda p: natural_key(p.name),
+    )
+    has_top = any((folder / n).exists() for n in VIDEO_NAMES) or (folder / "frames").exists()
+    if cams and has_top:
+        raise InputError(f"{folder}: holds both a top-level video (or frames/) and cam*/ folders")
+    view_dirs = cams or [folder]
+    views, cameras = [], []
+    for d in view_dirs:
+        cameras.append(load_camera(d / "camera.json"))
+        views.append(_frame_source(d))
+    truth = read_joint_csv(folder / "truth.csv", arm) if (folder / "truth.csv").exists() else None
+    return Sequence(views, cameras, init, truth, arm, folder.name, folder)
