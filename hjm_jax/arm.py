@@ -218,6 +218,7 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
             parents,
             model=settings.velocity,
             ridge=settings.ar_ridge,
+            max_root=settings.ar_max_root,
             max_speed=settings.max_speed,
         )
 

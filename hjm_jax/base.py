@@ -116,10 +116,13 @@ def reweight(
 ) -> tuple[Float[Array, " particles"], Float[Array, ""], Float[Array, ""]]:
     """Eq. (6) in log space: (normalised log-weights, log evidence, ESS)."""
     ll = safe_log_likelihood(log_likelihood)
-    unnormalised = base_log_weights + ll
-    log_evidence = jax.nn.logsumexp(unnormalised)
-    log_weights = unnormalised - log_evidence
-    return log_weights, log_evidence, effective_sample_size(log_weights)
+    # Shift by the best particle first: near the bound, float32 spacing is coarse enough that
+    # adding the base weights directly would round equal likelihoods into unequal weights.
+    top = jnp.max(ll)
+    unnormalised = base_log_weights + (ll - top)
+    log_norm = jax.nn.logsumexp(unnormalised)
+    log_weights = unnormalised - log_norm
+    return log_weights, log_norm + top, effective_sample_size(log_weights)
 
 
 def weighted_mean(

@@ -63,14 +63,17 @@ def relative_velocity(
 
 
 def fit_ar2(
-    history: Float[Array, "history joints 3"], count: Int[Array, ""], ridge: float
+    history: Float[Array, "history joints 3"],
+    count: Int[Array, ""],
+    ridge: float,
+    max_root: float = 1.0,
 ) -> Float[Array, "joints 3 2"]:
     """Per joint and axis, least-squares coefficients a of r_s ~ a1 r_{s-1} + a2 r_{s-2}, eq. (12).
 
     The fit is ridge-regularised towards constant velocity (a = (1, 0)), with a strength
     relative to the data's own scale, so a short or motionless history (an ill-conditioned
-    2x2 system) falls back smoothly to eq. (11)'s finite differences; then it is shrunk into
-    the stable region.
+    2x2 system) falls back smoothly to eq. (11)'s finite differences; then it is clipped to
+    roots of modulus <= `max_root` (`stabilise_ar2`).
     """
     target = history[:-2]
     lag1, lag2 = history[1:-1], history[2:]
@@ -86,11 +89,20 @@ def fit_ar2(
     b1 = b1 + lam  # prior a0 = (1, 0)
     det = a11 * a22 - s12 * s12
     coef = jnp.stack([(a22 * b1 - s12 * b2) / det, (a11 * b2 - s12 * b1) / det], -1)
-    # Keep the recursion stable: |a1| + |a2| <= 1 bounds both roots inside the unit circle
-    # (constant velocity, a = (1, 0), sits on the edge). An unstable fit to noisy estimates
-    # would otherwise make the predicted velocity grow geometrically.
-    total = jnp.sum(jnp.abs(coef), -1, keepdims=True)
-    return coef / jnp.maximum(total, 1.0)
+    return stabilise_ar2(coef, max_root)
+
+
+def stabilise_ar2(coef: Float[Array, "... 2"], max_root: float) -> Float[Array, "... 2"]:
+    """Clip AR(2) coefficients so both roots of z^2 - a1 z - a2 have modulus <= max_root.
+
+    With b = (a1 / rho, a2 / rho^2) the roots lie in the disc of radius rho iff b is in the
+    stability triangle |b1| <= 1 - b2, -1 <= b2 <= 1. An unstable fit to noisy estimates would
+    otherwise make the predicted velocity grow geometrically; constant velocity (1, 0) becomes
+    the slightly damped (rho, 0).
+    """
+    b2 = jnp.clip(coef[..., 1] / max_root**2, -1.0, 1.0)
+    b1 = jnp.clip(coef[..., 0] / max_root, -(1.0 - b2), 1.0 - b2)
+    return jnp.stack([b1 * max_root, b2 * max_root**2], -1)
 
 
 def predict_relative(
@@ -99,6 +111,7 @@ def predict_relative(
     *,
     model: str,
     ridge: float,
+    max_root: float,
     max_speed: float,
 ) -> Float[Array, "joints 3"]:
     """Predicted relative velocity for the next frame, eqs. (11)-(12)."""
@@ -108,7 +121,7 @@ def predict_relative(
     if model == "constant":
         pred = newest
     else:
-        coef = fit_ar2(history, count, ridge)
+        coef = fit_ar2(history, count, ridge, max_root)
         ar = coef[..., 0] * history[0] + coef[..., 1] * history[1]
         # t = 1, 2: finite differences (eq. 11); from t = 3 on, the fitted AR(2) (eq. 12).
         pred = jnp.where(count >= 3, ar, newest)
@@ -125,6 +138,7 @@ def update_velocity(
     *,
     model: str,
     ridge: float,
+    max_root: float,
     max_speed: float,
 ) -> VelocityState:
     """Record this frame's estimates and predict the next relative velocities."""
@@ -132,5 +146,7 @@ def update_velocity(
     rel = relative_velocity(velocity, parents)
     history = jnp.concatenate([rel[None], state.history[:-1]], 0)
     count = jnp.minimum(state.count + 1, history.shape[0])
-    mean = predict_relative(history, count, model=model, ridge=ridge, max_speed=max_speed)
+    mean = predict_relative(
+        history, count, model=model, ridge=ridge, max_root=max_root, max_speed=max_speed
+    )
     return VelocityState(previous=estimates, history=history, count=count, mean=mean)

@@ -32,6 +32,7 @@ class Settings(NamedTuple):
     velocity: str = "ar2"
     ar_history: int = 32  # frames of relative-velocity history the AR(2) fit uses
     ar_ridge: float = 0.1  # ridge towards constant velocity, relative to the data's scale
+    ar_max_root: float = 0.98  # the AR(2) recursion's roots are kept within this modulus
     max_speed: float = 80.0  # mm per frame: the predicted velocity is clipped to this norm
     # Appearance: limb rectangle and colour histogram.
     arm_height: float = 10.0  # the seed's ArmHeight, px

@@ -1,0 +1,212 @@
+"""The `hjm` command line. Validates everything before JAX is imported; bad input gets one
+stderr line and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+from collections.abc import Sequence as Seq
+from pathlib import Path
+
+from .errors import InputError
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises InputError (one line, no usage text) instead of exiting."""
+
+    def error(self, message: str):
+        raise InputError(message)
+
+
+def _whole(flag: str, low: int = 1):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _add_tracking_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--particles", type=_whole("--particles"), default=200)
+    p.add_argument("--method", choices=("hjm", "naive"), default="hjm")
+    p.add_argument("--root", choices=("tracked", "fixed"), default="tracked")
+    p.add_argument("--arm", choices=("right", "left"), default="right")
+    p.add_argument("--seed", type=_whole("--seed", 0), default=0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = _Parser(prog="hjm", description="3D arm tracking with the Hierarchy Joint Model filter")
+    parser.add_argument("--version", action="version", version=f"hjm_jax {__version__}")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    p = sub.add_parser("track", help="track a sequence folder")
+    p.add_argument("seq")
+    p.add_argument("--out", required=True)
+    _add_tracking_options(p)
+    p.add_argument("--overlay")
+    p.add_argument("--info")
+
+    p = sub.add_parser("eval", help="compare a track with ground truth")
+    p.add_argument("track")
+    p.add_argument("truth")
+    p.add_argument("--camera")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--arm", choices=("right", "left"), default="right")
+    return parser
+
+
+def output_file(path: str, flag: str, inputs: Seq[Path] = ()) -> Path:
+    """Validate an output file path: its folder exists and is writable, it is not an input."""
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise InputError(f"{flag} {out}: is a folder, expected a file name")
+    if not parent.is_dir():
+        raise InputError(f"{flag} {out}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise InputError(f"{flag} {out}: folder {parent} is not writable")
+    resolved = out.resolve()
+    for p in inputs:
+        if Path(p).resolve() == resolved:
+            raise InputError(f"{flag} {out}: is one of the inputs; refusing to overwrite it")
+    return out
+
+
+def sequence_inputs(folder: Path) -> list[Path]:
+    """Every file of a sequence folder (inputs an output must not replace)."""
+    return [p for p in Path(folder).rglob("*") if p.is_file()] if Path(folder).is_dir() else []
+
+
+def _distinct(outputs: dict[str, Path | None]) -> None:
+    seen: dict[Path, str] = {}
+    for flag, path in outputs.items():
+        if path is None:
+            continue
+        r = path.resolve()
+        if r in seen:
+            raise InputError(f"{flag} {path}: same file as {seen[r]}")
+        seen[r] = flag
+
+
+class _Progress:
+    """A tqdm bar (frames/s) on a terminal, silent otherwise; remembers how far it got."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.done = 0
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="frame", file=sys.stderr, leave=False)
+
+    def __call__(self, n: int) -> None:
+        self.done += n
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def cmd_track(args) -> int:
+    from .sequence import load_sequence
+    from .tracking import check_options
+
+    seq_dir = Path(args.seq)
+    inputs = sequence_inputs(seq_dir)
+    out = output_file(args.out, "--out", inputs)
+    overlay = output_file(args.overlay, "--overlay", inputs) if args.overlay else None
+    info = output_file(args.info, "--info", inputs) if args.info else None
+    _distinct({"--out": out, "--overlay": overlay, "--info": info})
+    check_options(args.particles, args.method, args.root, args.seed)
+    seq = load_sequence(seq_dir, arm=args.arm)
+
+    from .evaluation import evaluate, format_table
+    from .tracking import check_memory, track
+    from .settings import Settings
+
+    check_memory(args.particles, args.method, args.root, Settings(), seq.num_views)
+    progress = _Progress(seq.num_frames, sys.stderr.isatty())
+    try:
+        result = track(
+            seq, particles=args.particles, method=args.method, root=args.root, seed=args.seed,
+            progress=progress,
+        )
+    except KeyboardInterrupt:
+        progress.close()
+        print(
+            f"hjm track: interrupted at frame {progress.done} of {seq.num_frames}; nothing written",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    progress.close()
+    result.save(out)
+    if info is not None:
+        result.save_info(info)
+    if overlay is not None:
+        from .overlay import write_overlay
+
+        write_overlay(overlay, seq, result)
+    ms = 1000.0 * result.timing["filter_s"] / max(seq.num_frames - 1, 1)
+    print(f"tracked {seq.num_frames} frames ({args.method}, root {args.root}, N={args.particles}): "
+          f"{ms:.2f} ms/frame incl. compile; wrote {out}")
+    if seq.truth is not None:
+        print(format_table(evaluate(result, seq.truth, seq.cameras[0]), seq.arm))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .evaluation import evaluate, format_table
+    from .io import load_camera, read_joint_csv
+
+    track = read_joint_csv(args.track, args.arm)
+    truth = read_joint_csv(args.truth, args.arm)
+    if track.shape[0] != truth.shape[0]:
+        raise InputError(f"{args.track}: has {track.shape[0]} frames but {args.truth} has {truth.shape[0]}")
+    camera = load_camera(args.camera) if args.camera else None
+    result = evaluate(track, truth, camera, arm=args.arm)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_table(result, args.arm))
+    return 0
+
+
+COMMANDS = {"track": cmd_track, "eval": cmd_eval}
+
+
+def main(argv: Seq[str] | None = None) -> int:
+    """Run `hjm`; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            raise InputError("a command is needed: track, eval (see hjm --help)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # library warnings never reach the user's terminal
+            return COMMANDS[args.command](args)
+    except InputError as e:
+        print(f"hjm: {str(e).splitlines()[0] if str(e) else 'bad input'}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("hjm: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

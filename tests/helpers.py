@@ -1,0 +1,89 @@
+"""Shared test helpers: reference cameras, a compile counter, a small rendered sequence."""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import numpy as np
+
+from hjm_jax.calibration import Camera, camera_from_dict, rodrigues
+
+SPEC_CAMERA = {
+    "width": 640,
+    "height": 480,
+    "K": [[1000.0, 0.0, 320.0], [0.0, 1000.0, 240.0], [0.0, 0.0, 1.0]],
+    "dist": [0.0, 0.0, 0.0, 0.0, 0.0],
+    "R": [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
+    "t": [0.0, 1300.0, 3500.0],
+}
+# A frontal view turned upside-up: +z world is up in the image.
+FRONT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def random_camera(rng: np.random.Generator, skew: float = 0.0, distortion: bool = True) -> Camera:
+    """A camera looking at the origin region from ~3.5 m, slightly rotated, with distortion."""
+    R = rodrigues(rng.normal(0, 0.15, 3)) @ FRONT
+    f = rng.uniform(600, 1400)
+    dist = [rng.normal(0, 0.15), rng.normal(0, 0.1), rng.normal(0, 0.002), rng.normal(0, 0.002), rng.normal(0, 0.02)]
+    return camera_from_dict(
+        {
+            "width": 640,
+            "height": 480,
+            "K": [[f, skew, rng.uniform(300, 340)], [0, f * rng.uniform(0.98, 1.02), rng.uniform(220, 260)], [0, 0, 1]],
+            "dist": dist if distortion else [0.0] * 5,
+            "R": R.tolist(),
+            "t": [rng.normal(0, 50), 1300 + rng.normal(0, 50), 3500 + rng.normal(0, 200)],
+        }
+    )
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Count XLA backend compilations inside the block: `with count_compiles() as n: ...; n[0]`."""
+    count = [0]
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            count[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield count
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
+    """(T, 3, 3) right-arm motion: elbow and wrist swing mostly in the image plane."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(num_frames) / fps
+    shoulder = np.array([-200.0, 0.0, 1450.0])
+    f1, f2 = rng.uniform(0.3, 0.5), rng.uniform(0.4, 0.7)
+    a = np.deg2rad(-55 + 35 * np.sin(2 * np.pi * f1 * t))
+    elbow = shoulder + 290 * np.stack([np.sin(a), 0.1 * np.sin(a), -np.cos(a)], -1)
+    b = a + np.deg2rad(70 + 45 * np.sin(2 * np.pi * f2 * t + 0.5))
+    wrist = elbow + 250 * np.stack([np.sin(b), 0.1 * np.cos(b), -np.cos(b)], -1)
+    wrist = elbow + 250 * (wrist - elbow) / np.linalg.norm(wrist - elbow, axis=-1, keepdims=True)
+    elbow_dir = (elbow - shoulder) / np.linalg.norm(elbow - shoulder, axis=-1, keepdims=True)
+    elbow = shoulder + 290 * elbow_dir
+    return np.stack([np.broadcast_to(shoulder, elbow.shape), elbow, wrist], 1)
+
+
+def small_camera() -> Camera:
+    """The SPEC camera at half resolution (320 x 240)."""
+    d = dict(SPEC_CAMERA)
+    d.update(width=320, height=240, K=[[500.0, 0.0, 160.0], [0.0, 500.0, 120.0], [0.0, 0.0, 1.0]])
+    return camera_from_dict(d)
+
+
+def rendered_sequence(num_frames: int = 48, seed: int = 0):
+    """(frames (T, 240, 320, 3), camera, truth (T, 3, 3)) rendered by the package's renderer."""
+    from hjm_jax.render import Look, complete_body, procedural_background, render_view
+
+    rng = np.random.default_rng(seed)
+    truth = swing_motion(num_frames, seed=seed)
+    cam = small_camera()
+    body = complete_body({"right_shoulder": truth[:, 0], "right_elbow": truth[:, 1], "right_wrist": truth[:, 2]})
+    frames = render_view(cam, body, background=procedural_background(240, 320, rng), look=Look.random(rng), rng=rng)
+    return frames, cam, truth

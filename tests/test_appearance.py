@@ -1,0 +1,167 @@
+"""Limb sampling, bilinear sampling, soft vs hard histogram, Bhattacharyya, gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import SPEC_CAMERA, count_compiles
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hjm_jax import appearance
+from hjm_jax.arm import limb_similarity
+from hjm_jax.calibration import camera_from_dict
+from hjm_jax.camera import to_device
+from hjm_jax.settings import Settings
+
+
+def _image(seed=0, h=48, w=64):
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def test_rectangle_points_geometry_against_loop():
+    a, b = jnp.array([10.0, 20.0]), jnp.array([40.0, 60.0])
+    pts, w = appearance.rectangle_points(a, b, height=10.0, n_along=5, n_across=4)
+    d = np.array([30.0, 40.0])
+    u = d / 50.0
+    n = np.array([-u[1], u[0]])
+    want = []
+    for i in range(5):
+        for j in range(4):
+            want.append(np.array([10.0, 20.0]) + (i + 0.5) / 5 * d + 10.0 * ((j + 0.5) / 4 - 0.5) * n)
+    np.testing.assert_allclose(np.asarray(pts), np.array(want), atol=1e-4)
+    assert np.all(np.asarray(w) > 0)
+    # Kernel falls off across the limb: the centre columns weigh more than the edges.
+    wr = np.asarray(w).reshape(5, 4)
+    assert wr[0, 1] > wr[0, 0] and wr[0, 2] > wr[0, 3]
+
+
+def test_bilinear_sampling_against_loop_and_nearest():
+    img = _image()
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-2, -2], [66, 50], (300, 2))
+    size = jnp.array([64.0, 48.0])
+    col, inside = appearance.sample_image(jnp.asarray(img), size, jnp.asarray(pts, jnp.float32))
+    col, inside = np.asarray(col), np.asarray(inside)
+    for (x, y), c, ok in zip(pts, col, inside, strict=True):
+        assert ok == (0 <= x <= 63 and 0 <= y <= 47)
+        if not ok:
+            continue
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        x1, y1 = min(x0 + 1, 63), min(y0 + 1, 47)
+        fx, fy = x - x0, y - y0
+        want = (
+            img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy)
+            + img[y1, x0] * (1 - fx) * fy + img[y1, x1] * fx * fy
+        )
+        np.testing.assert_allclose(c, want, atol=2e-3)
+    near, _ = appearance.sample_image(jnp.asarray(img), size, jnp.array([[3.2, 4.7]]), interpolation="nearest")
+    np.testing.assert_array_equal(np.asarray(near)[0], img[5, 3].astype(np.float32))
+
+
+def test_hard_histogram_against_numpy():
+    rng = np.random.default_rng(2)
+    col = rng.uniform(0, 255.99, (500, 3))
+    w = rng.uniform(0.1, 1.0, 500)
+    h = np.asarray(appearance.hard_histogram(jnp.asarray(col, jnp.float32), jnp.asarray(w, jnp.float32), 8))
+    want, _ = np.histogramdd(col, bins=(8, 8, 8), range=[(0, 256)] * 3, weights=w)
+    np.testing.assert_allclose(h, want.reshape(-1) / w.sum(), atol=1e-6)
+
+
+@pytest.mark.parametrize("bins", [4, 8])
+def test_soft_histogram_tends_to_hard(bins):
+    rng = np.random.default_rng(3)
+    width = 256 / bins
+    # Keep values away from bin edges, where the limit is 1/2 on each side.
+    col = (rng.integers(0, bins, (400, 3)) + rng.uniform(0.1, 0.9, (400, 3))) * width
+    w = jnp.asarray(rng.uniform(0.1, 1.0, 400), jnp.float32)
+    col = jnp.asarray(col, jnp.float32)
+    hard = np.asarray(appearance.hard_histogram(col, w, bins))
+    errors = []
+    for bw in (0.3, 0.1, 0.02):
+        soft = np.asarray(appearance.soft_histogram(col, w, bins, bw))
+        np.testing.assert_allclose(soft.sum(), 1.0, atol=1e-5)
+        errors.append(np.abs(soft - hard).sum())
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-4
+
+
+def test_soft_assignment_rows_sum_to_one_and_match_kernel_mass():
+    vals = jnp.array([0.0, 17.3, 128.0, 255.0])
+    a = np.asarray(appearance.soft_assignment(vals, 8, 0.5))
+    np.testing.assert_allclose(a.sum(1), 1.0, atol=1e-6)
+    # Independent: kernel mass inside bin 1 ([32, 64)) for value 17.3 with std 16.
+    from math import erf, sqrt
+
+    cdf = lambda x: 0.5 * (1 + erf((x - 17.3) / (16.0 * sqrt(2))))  # noqa: E731
+    np.testing.assert_allclose(a[1, 1], cdf(64) - cdf(32), atol=1e-5)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40))
+def test_histograms_normalised_and_bhattacharyya_bounds(seed, n):
+    rng = np.random.default_rng(seed)
+    # A fixed shape (40 samples, the first n weighted) so the kernels compile once.
+    col = jnp.asarray(rng.uniform(0, 255, (40, 3)), jnp.float32)
+    w = jnp.asarray(np.where(np.arange(40) < n, rng.uniform(0.0, 1.0, 40) + 1e-3, 0.0), jnp.float32)
+    hard, soft, bc_self, bc_other = _histogram_checks(col, w)
+    for h, bc in zip((hard, soft), np.asarray(bc_self), strict=True):
+        h = np.asarray(h)
+        assert np.all(h >= 0)
+        np.testing.assert_allclose(h.sum(), 1.0, atol=1e-5)
+        assert abs(bc - 1.0) < 1e-5
+    assert 0.0 <= float(bc_other) <= 1.0
+
+
+@jax.jit
+def _histogram_checks(col, w):
+    hard = appearance.hard_histogram(col, w, 8)
+    soft = appearance.soft_histogram(col, w, 8, 0.5)
+    other = appearance.hard_histogram(jnp.flip(col, axis=1) * 0.5, w, 8)
+    bc_self = jnp.stack([appearance.bhattacharyya(hard, hard), appearance.bhattacharyya(soft, soft)])
+    return hard, soft, bc_self, appearance.bhattacharyya(hard, other)
+
+
+def test_bhattacharyya_less_than_one_for_different():
+    p = jnp.array([0.5, 0.5, 0.0, 0.0])
+    q = jnp.array([0.25, 0.25, 0.25, 0.25])
+    assert float(appearance.bhattacharyya(p, q)) == pytest.approx(np.sqrt(0.125) * 2, abs=1e-6)
+    assert float(appearance.bhattacharyya(p, jnp.array([0.0, 0.0, 0.5, 0.5]))) == 0.0
+
+
+def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
+    cam = to_device(camera_from_dict(SPEC_CAMERA))
+    # A smooth ramp from red (left) to blue (right) that the limb lies across.
+    ramp = np.clip((np.arange(640) - 150) / 300.0, 0, 1)[None, :, None]
+    img = (1 - ramp) * np.array([200, 40, 40]) + ramp * np.array([40, 40, 200])
+    img = jnp.asarray(np.broadcast_to(img, (480, 640, 3)).astype(np.uint8))
+    s = Settings(histogram="soft")
+    shoulder = jnp.array([-200.0, 0.0, 1450.0])
+    wrist = jnp.array([40.0, 0.0, 1450.0])
+    ref = appearance.soft_histogram(jnp.array([[200.0, 40.0, 40.0]]), jnp.ones(1), 8, 0.5)
+    f = lambda p: limb_similarity(s, img, cam, ref, shoulder, p)  # noqa: E731
+    g = np.asarray(jax.jit(jax.grad(f))(wrist))
+    assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    # Pulling the wrist back onto the red side raises the similarity: the gradient says so.
+    assert g[0] < 0
+
+
+def test_vmapped_region_histogram_matches_loop_and_does_not_recompile():
+    img = jnp.asarray(_image(4, 120, 160))
+    size = jnp.array([160.0, 120.0])
+    rng = np.random.default_rng(5)
+    starts = jnp.asarray(rng.uniform(10, 100, (16, 2)), jnp.float32)
+    ends = jnp.asarray(rng.uniform(10, 100, (16, 2)), jnp.float32)
+
+    def one(a, b):
+        pts, w = appearance.rectangle_points(a, b, height=10.0, n_along=12, n_across=4)
+        return appearance.region_histogram(img, size, pts, w, bins=8)
+
+    batched = jax.jit(jax.vmap(one))
+    out = np.asarray(batched(starts, ends))
+    for i in range(16):
+        np.testing.assert_allclose(out[i], np.asarray(one(starts[i], ends[i])), atol=1e-6)
+    shifted = starts + 1.0
+    with count_compiles() as n:
+        batched(shifted, ends).block_until_ready()
+    assert n[0] == 0
