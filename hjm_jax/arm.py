@@ -82,7 +82,9 @@ def limb_points(settings: Settings, camera: Camera, start, end, density: int = 1
 def patch_points(settings: Settings, camera: Camera, point, density: int = 1):
     """Sample points of the square around a joint's projection, and visibility."""
     c, visible = project(camera, point)
-    pts, w = appearance.square_points(c, side=settings.patch_size, n=settings.patch_samples * density)
+    pts, w = appearance.square_points(
+        c, side=settings.patch_size, n=settings.patch_samples * density
+    )
     return pts, w, visible
 
 
@@ -148,7 +150,9 @@ def reference_histograms(
     return jax.vmap(one_view)(frames, cameras)
 
 
-def root_scale_tril(settings: Settings, camera_rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+def root_scale_tril(
+    settings: Settings, camera_rotation: Float[Array, "3 3"]
+) -> Float[Array, "3 3"]:
     """Cholesky factor of the shoulder proposal: wide across the first view, narrow along it."""
     std = jnp.sqrt(
         jnp.array(
@@ -177,29 +181,43 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
     num_views = scene.references.shape[0]
     scale = settings.likelihood_scale
     step_tril = jnp.diag(jnp.sqrt(jnp.asarray(settings.sigma, jnp.float32)))
+    optical_axis = scene.cameras.R[0, 2]
+    depth_gain = settings.depth_velocity_gain if num_views == 1 else 1.0
+
+    def relative_mean(dynamics, j):
+        """Joint j's predicted velocity relative to its parent (depth damped in one view)."""
+        mean = dynamics.mean[j]
+        return mean - (1.0 - depth_gain) * (mean @ optical_axis) * optical_axis
 
     def views(fn, frames, *args):
         """Sum over views of `fn(image, camera, references_of_view, *args)`."""
-        return jnp.sum(jax.vmap(lambda im, cam, ref: fn(im, cam, ref, *args))(
-            frames, scene.cameras, scene.references
-        ))
+        return jnp.sum(
+            jax.vmap(lambda im, cam, ref: fn(im, cam, ref, *args))(
+                frames, scene.cameras, scene.references
+            )
+        )
 
     def upper(frames, shoulder, elbow):
         return views(
             lambda im, cam, ref, a, b: limb_similarity(settings, im, cam, ref[UPPER_ARM], a, b),
-            frames, shoulder, elbow,
+            frames,
+            shoulder,
+            elbow,
         )
 
     def fore(frames, elbow, wrist):
         return views(
             lambda im, cam, ref, a, b: limb_similarity(settings, im, cam, ref[FOREARM], a, b),
-            frames, elbow, wrist,
+            frames,
+            elbow,
+            wrist,
         )
 
     def patch(frames, shoulder):
         return views(
             lambda im, cam, ref, a: patch_similarity(settings, im, cam, ref[PATCH], a),
-            frames, shoulder,
+            frames,
+            shoulder,
         )
 
     joint_weights, joint_weight = likelihood_weights(settings, root)
@@ -225,12 +243,14 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
     def propose(key, j, x_prev, parent_prev, parent_now, dynamics):
         arm_joint = j + first
         if arm_joint == 0:
-            return propagate(key, x_prev, dynamics.mean[j], scene.root_scale)
+            return propagate(key, x_prev, relative_mean(dynamics, j), scene.root_scale)
         if parent_now is None:  # the elbow below a fixed shoulder
-            x = propagate(key, x_prev, dynamics.mean[j], step_tril)
+            x = propagate(key, x_prev, relative_mean(dynamics, j), step_tril)
             centre = jnp.broadcast_to(scene.shoulder, x.shape)
         else:  # moves with its parent, plus its own relative velocity
-            x = propagate(key, x_prev, parent_now - parent_prev + dynamics.mean[j], step_tril)
+            x = propagate(
+                key, x_prev, parent_now - parent_prev + relative_mean(dynamics, j), step_tril
+            )
             centre = parent_now
         radius = scene.bones[arm_joint - 1]
         return jax.vmap(sphere_project, in_axes=(0, 0, None))(x, centre, radius)
@@ -243,9 +263,11 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
     def log_likelihood(j, x, parent_now, dynamics, obs):
         arm_joint = j + first
         if arm_joint == 0:
+
             def one(p):
                 sim = settings.patch_weight * patch(obs, p) + upper(obs, p, root_hint(p, dynamics))
                 return sim
+
             sim = jax.vmap(one)(x)
         elif arm_joint == 1:
             parent = jnp.broadcast_to(scene.shoulder, x.shape) if parent_now is None else parent_now

@@ -55,8 +55,8 @@ class ChainModel(NamedTuple):
 class FilterState(NamedTuple):
     """Carried by the scan. HJM: particles (K, N, D); naive: (N^K, K, D)."""
 
-    particles: Float[Array, "..."]
-    log_weights: Float[Array, "..."]
+    particles: Float[Array, ...]
+    log_weights: Float[Array, ...]
     estimates: Float[Array, "joints dim"]
     dynamics: Any
 
@@ -127,7 +127,7 @@ def reweight(
 
 def weighted_mean(
     log_weights: Float[Array, " particles"], particles: Float[Array, "particles ..."]
-) -> Float[Array, "..."]:
+) -> Float[Array, ...]:
     """Eq. (7)/(10): sum_k w_k x_k."""
     return jnp.tensordot(jnp.exp(log_weights), particles, axes=1)
 

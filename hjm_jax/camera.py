@@ -32,7 +32,9 @@ def stack(cameras: list[Camera]) -> Camera:
     return Camera(*(jnp.stack(field) for field in zip(*devs, strict=True)))
 
 
-def project(camera: Camera, point: Float[Array, " 3"]) -> tuple[Float[Array, " 2"], Bool[Array, ""]]:
+def project(
+    camera: Camera, point: Float[Array, " 3"]
+) -> tuple[Float[Array, " 2"], Bool[Array, ""]]:
     """Project one world point to pixels, as cv2.projectPoints but honouring skew.
 
     Args:

@@ -48,7 +48,9 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = _Parser(prog="hjm", description="3D arm tracking with the Hierarchy Joint Model filter")
+    parser = _Parser(
+        prog="hjm", description="3D arm tracking with the Hierarchy Joint Model filter"
+    )
     parser.add_argument("--version", action="version", version=f"hjm_jax {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
@@ -136,14 +138,18 @@ def cmd_track(args) -> int:
     seq = load_sequence(seq_dir, arm=args.arm)
 
     from .evaluation import evaluate, format_table
-    from .tracking import check_memory, track
     from .settings import Settings
+    from .tracking import check_memory, track
 
     check_memory(args.particles, args.method, args.root, Settings(), seq.num_views)
     progress = _Progress(seq.num_frames, sys.stderr.isatty())
     try:
         result = track(
-            seq, particles=args.particles, method=args.method, root=args.root, seed=args.seed,
+            seq,
+            particles=args.particles,
+            method=args.method,
+            root=args.root,
+            seed=args.seed,
             progress=progress,
         )
     except KeyboardInterrupt:
@@ -162,8 +168,10 @@ def cmd_track(args) -> int:
 
         write_overlay(overlay, seq, result)
     ms = 1000.0 * result.timing["filter_s"] / max(seq.num_frames - 1, 1)
-    print(f"tracked {seq.num_frames} frames ({args.method}, root {args.root}, N={args.particles}): "
-          f"{ms:.2f} ms/frame incl. compile; wrote {out}")
+    print(
+        f"tracked {seq.num_frames} frames ({args.method}, root {args.root}, N={args.particles}): "
+        f"{ms:.2f} ms/frame incl. compile; wrote {out}"
+    )
     if seq.truth is not None:
         print(format_table(evaluate(result, seq.truth, seq.cameras[0]), seq.arm))
     return 0
@@ -176,7 +184,9 @@ def cmd_eval(args) -> int:
     track = read_joint_csv(args.track, args.arm)
     truth = read_joint_csv(args.truth, args.arm)
     if track.shape[0] != truth.shape[0]:
-        raise InputError(f"{args.track}: has {track.shape[0]} frames but {args.truth} has {truth.shape[0]}")
+        raise InputError(
+            f"{args.track}: has {track.shape[0]} frames but {args.truth} has {truth.shape[0]}"
+        )
     camera = load_camera(args.camera) if args.camera else None
     result = evaluate(track, truth, camera, arm=args.arm)
     if args.json:

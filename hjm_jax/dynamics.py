@@ -56,9 +56,7 @@ def relative_velocity(
     velocity: Float[Array, "joints 3"], parents: tuple[int, ...]
 ) -> Float[Array, "joints 3"]:
     """Each joint's velocity minus its parent's (a chain root keeps its own)."""
-    parent_velocity = [
-        velocity[p] if p >= 0 else jnp.zeros_like(velocity[0]) for p in parents
-    ]
+    parent_velocity = [velocity[p] if p >= 0 else jnp.zeros_like(velocity[0]) for p in parents]
     return velocity - jnp.stack(parent_velocity)
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from .calibration import Camera, as_camera, project_points, to_camera_frame
 from .errors import InputError
-from .kinematics import joint_names
+from .joints import joint_names
 
 
 def _mean_std(abs_err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -30,7 +30,9 @@ def _joints(x: Any, what: str) -> np.ndarray:
     return arr
 
 
-def evaluate(track: Any, truth: Any, camera: Camera | dict | None = None, arm: str | None = None) -> dict:
+def evaluate(
+    track: Any, truth: Any, camera: Camera | dict | None = None, arm: str | None = None
+) -> dict:
     """The numbers of `hjm eval`, as a dict shaped like its JSON.
 
     Args:
@@ -65,7 +67,8 @@ def evaluate(track: Any, truth: Any, camera: Camera | dict | None = None, arm: s
         c_err = np.abs(to_camera_frame(cam, est) - to_camera_frame(cam, ref))
         c_mean, c_std = _mean_std(c_err)
         out["camera"] = {
-            name: {"mean": c_mean[j].tolist(), "std": c_std[j].tolist()} for j, name in enumerate(names)
+            name: {"mean": c_mean[j].tolist(), "std": c_std[j].tolist()}
+            for j, name in enumerate(names)
         }
         px_est, _ = project_points(cam, est)
         px_ref, _ = project_points(cam, ref)

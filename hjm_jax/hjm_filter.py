@@ -14,8 +14,8 @@ from .base import (
     FilterState,
     StepInfo,
     resample_particles,
-    safe_log_likelihood,
     reweight,
+    safe_log_likelihood,
     weighted_mean,
 )
 
@@ -38,8 +38,12 @@ def make_hjm_filter(
 
     def init(key, estimates):
         del key  # every particle starts at the given pose
-        particles = jnp.broadcast_to(estimates[:, None, :], (num_joints, num_particles, estimates.shape[-1]))
-        log_weights = jnp.full((num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype)
+        particles = jnp.broadcast_to(
+            estimates[:, None, :], (num_joints, num_particles, estimates.shape[-1])
+        )
+        log_weights = jnp.full(
+            (num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype
+        )
         return FilterState(particles, log_weights, estimates, model.init_dynamics(estimates))
 
     def step(key, state, obs):

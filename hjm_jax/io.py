@@ -20,7 +20,7 @@ import numpy as np
 
 from .calibration import Camera, camera_from_dict
 from .errors import InputError
-from .kinematics import joint_names
+from .joints import joint_names
 
 AXES = ("x", "y", "z")
 
@@ -68,9 +68,7 @@ def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.nda
         raise InputError(f"{where}: a joint position is not finite")
     for (a, b), bone in zip(((0, 1), (1, 2)), ("upper arm", "forearm"), strict=True):
         if np.linalg.norm(pose[a] - pose[b]) < 1.0:
-            raise InputError(
-                f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)"
-            )
+            raise InputError(f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)")
     return pose
 
 
@@ -109,11 +107,15 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
             try:
                 out[i, k] = float(row[c])
             except ValueError:
-                raise InputError(f"{path}: line {line}: {want[k]} is not a number ({row[c]!r})") from None
+                raise InputError(
+                    f"{path}: line {line}: {want[k]} is not a number ({row[c]!r})"
+                ) from None
         if not np.all(np.isfinite(out[i])):
             raise InputError(f"{path}: line {line} holds a non-finite value")
         if out[i, 0] != i:
-            raise InputError(f"{path}: line {line} is frame {row[cols[0]].strip()}, expected frame {i}")
+            raise InputError(
+                f"{path}: line {line} is frame {row[cols[0]].strip()}, expected frame {i}"
+            )
     if out.shape[0] == 0:
         raise InputError(f"{path}: no frames")
     return out[:, 1:].reshape(-1, 3, 3)
@@ -125,7 +127,9 @@ def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"newline": "", "encoding": "utf-8"})) as f:
+        with os.fdopen(
+            fd, mode, **({} if "b" in mode else {"newline": "", "encoding": "utf-8"})
+        ) as f:
             yield f
         os.replace(tmp, path)
     except BaseException:
@@ -138,7 +142,9 @@ def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     """A temporary path beside `path` (for writers that take a file name), renamed on success."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix or path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.stem}.", suffix=suffix or path.suffix, dir=path.parent
+    )
     os.close(fd)
     try:
         yield Path(tmp)

@@ -1,28 +1,13 @@
-"""The arm as a kinematic chain: joint names, bone lengths and the bone-length sphere."""
+"""The bone-length constraint: the sphere around the parent joint, eq. (9)."""
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 from jax import lax
-import numpy as np
 from jaxtyping import Array, Float
 
-JOINTS = ("shoulder", "elbow", "wrist")
-# Parent of each arm joint (the shoulder is the root).
-PARENTS = (-1, 0, 1)
 # Degenerate sphere projections (a particle at the centre) go along this axis.
 _FALLBACK = (0.0, 0.0, -1.0)
-
-
-def joint_names(arm: str = "right") -> tuple[str, str, str]:
-    """`right_shoulder, right_elbow, right_wrist` (or `left_...`)."""
-    return tuple(f"{arm}_{j}" for j in JOINTS)
-
-
-def bone_lengths(pose: np.ndarray) -> np.ndarray:
-    """(2,) upper-arm and forearm lengths (mm) of a (3, 3) pose."""
-    pose = np.asarray(pose, np.float64)
-    return np.linalg.norm(pose[1:] - pose[:-1], axis=-1)
 
 
 def sphere_project(

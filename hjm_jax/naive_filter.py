@@ -16,8 +16,8 @@ from .base import (
     FilterState,
     StepInfo,
     resample_particles,
-    safe_log_likelihood,
     reweight,
+    safe_log_likelihood,
     weighted_mean,
 )
 
@@ -53,7 +53,9 @@ def make_naive_filter(
             parent_prev = prev[:, parent] if parent >= 0 else None
             parent_now = joints[parent] if parent >= 0 else None
             joints.append(
-                model.propose(propose_keys[j], j, prev[:, j], parent_prev, parent_now, state.dynamics)
+                model.propose(
+                    propose_keys[j], j, prev[:, j], parent_prev, parent_now, state.dynamics
+                )
             )
         x = jnp.stack(joints, axis=1)
         ll = safe_log_likelihood(model.joint_log_likelihood(x, state.dynamics, obs))
@@ -61,7 +63,9 @@ def make_naive_filter(
         means = weighted_mean(logw, x)
         estimates = []
         for j, parent in enumerate(parents):
-            estimates.append(model.estimate(j, means[j], estimates[parent] if parent >= 0 else None))
+            estimates.append(
+                model.estimate(j, means[j], estimates[parent] if parent >= 0 else None)
+            )
         estimates = jnp.stack(estimates)
         new_state = FilterState(
             particles=x,

@@ -19,7 +19,9 @@ TRACK_COLOUR = (255, 60, 40)  # RGB
 TRUTH_COLOUR = (40, 255, 80)
 
 
-def draw_arm(image: np.ndarray, camera: Camera, pose: np.ndarray, colour, thickness: int = 2) -> None:
+def draw_arm(
+    image: np.ndarray, camera: Camera, pose: np.ndarray, colour, thickness: int = 2
+) -> None:
     """Draw a (3, 3) pose's two bones and three joints on an RGB image in place."""
     px, visible = project_points(camera, np.asarray(pose, np.float64))
     pts = [tuple(int(round(v)) for v in p) for p in px]

@@ -64,7 +64,9 @@ def complete_body(points: dict[str, np.ndarray], arm: str = "right") -> dict[str
     out.setdefault(f"{other}_hip", pelvis + 120.0 * across)
     os_ = out[f"{other}_shoulder"]
     out.setdefault(f"{other}_elbow", os_ - 290.0 * up + 40.0 * across)
-    out.setdefault(f"{other}_wrist", out[f"{other}_elbow"] - 250.0 * up + 30.0 * np.array([0, -1.0, 0]))
+    out.setdefault(
+        f"{other}_wrist", out[f"{other}_elbow"] - 250.0 * up + 30.0 * np.array([0, -1.0, 0])
+    )
     return out
 
 
@@ -122,11 +124,16 @@ class ViewRenderer:
         lo, hi = lo - margin * span, hi + margin * span
         self.f = f
         self.origin = -lo * f  # ideal pixel of the optical axis
-        self.canvas_size = (int(np.ceil((hi[0] - lo[0]) * f)) + 2, int(np.ceil((hi[1] - lo[1]) * f)) + 2)
+        self.canvas_size = (
+            int(np.ceil((hi[0] - lo[0]) * f)) + 2,
+            int(np.ceil((hi[1] - lo[1]) * f)) + 2,
+        )
         self.map_x = (und[..., 0] * f + self.origin[0]).astype(np.float32)
         self.map_y = (und[..., 1] * f + self.origin[1]).astype(np.float32)
         cw, ch = self.canvas_size
-        self.background = cv2.resize(background, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
+        self.background = cv2.resize(background, (cw, ch), interpolation=cv2.INTER_AREA).astype(
+            np.float32
+        )
         gy, gx = np.mgrid[0:ch, 0:cw]
         self.grid_x = gx.astype(np.float32)
         self.grid_y = gy.astype(np.float32)
@@ -175,20 +182,39 @@ class ViewRenderer:
             (a, b), (za, zb) = self.ideal(np.stack([body[p], body[q]]))
             if min(za, zb) <= 10.0:
                 continue
-            parts.append(((za + zb) / 2, "limb", i, a, b, radius * self.f / za, radius * self.f / zb, tex))
-        for name, radius, tex in (("head", HEAD_RADIUS, 3), ("right_wrist", HAND_RADIUS, 3), ("left_wrist", HAND_RADIUS, 3)):
+            parts.append(
+                ((za + zb) / 2, "limb", i, a, b, radius * self.f / za, radius * self.f / zb, tex)
+            )
+        for name, radius, tex in (
+            ("head", HEAD_RADIUS, 3),
+            ("right_wrist", HAND_RADIUS, 3),
+            ("left_wrist", HAND_RADIUS, 3),
+        ):
             (c,), (z,) = self.ideal(body[name][None])
             if z > 10.0:
                 r = radius * self.f / z
                 parts.append((z, "blob", 100 + len(parts), c, c, r, r, tex))
         parts.sort(key=lambda item: -item[0])
         for _, _, i, a, b, ra, rb, tex in parts:
-            self._capsule(img, a, b, ra, rb, look.base[tex] * gain, look.stripe[tex] * gain, look.stripes[tex], 0.37 * i, 1.0)
+            self._capsule(
+                img,
+                a,
+                b,
+                ra,
+                rb,
+                look.base[tex] * gain,
+                look.stripe[tex] * gain,
+                look.stripes[tex],
+                0.37 * i,
+                1.0,
+            )
         return img
 
     def finish(self, canvas: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
         """Resample the ideal canvas into the real camera, add sensor noise, quantise."""
-        out = cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.remap(
+            canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         if noise > 0:
             out = out + rng.normal(0.0, noise, out.shape).astype(np.float32)
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)

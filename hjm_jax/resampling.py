@@ -26,7 +26,7 @@ def systematic(
     key: PRNGKeyArray, weights: Float[Array, " particles"], num_samples: int
 ) -> Int[Array, " samples"]:
     """One uniform offset, evenly spaced positions: the lowest-variance classic."""
-    u = (jax.random.uniform(key, (), weights.dtype) + jnp.arange(num_samples, dtype=weights.dtype))
+    u = jax.random.uniform(key, (), weights.dtype) + jnp.arange(num_samples, dtype=weights.dtype)
     return _sorted_uniforms_to_indices(weights, u / num_samples)
 
 

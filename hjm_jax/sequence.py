@@ -46,7 +46,9 @@ class ArrayFrames(FrameSource):
     def __init__(self, frames: Any, name: str = "frames"):
         frames = np.asarray(frames)
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
-            raise InputError(f"{name}: frames must be a (T, H, W, 3) array, got shape {list(frames.shape)}")
+            raise InputError(
+                f"{name}: frames must be a (T, H, W, 3) array, got shape {list(frames.shape)}"
+            )
         if frames.dtype != np.uint8:
             raise InputError(f"{name}: frames must be uint8 RGB, got {frames.dtype}")
         self.frames, self.name = frames, name
@@ -97,7 +99,9 @@ class VideoFrames(FrameSource):
             for t in range(self._count):
                 ok, frame = cap.read()
                 if not ok or frame is None:
-                    raise InputError(f"{self.path}: video ends early, at frame {t} of {self._count}")
+                    raise InputError(
+                        f"{self.path}: video ends early, at frame {t} of {self._count}"
+                    )
                 if frame.shape[:2] != self._shape:
                     raise InputError(f"{self.path}: frame {t} changes size")
                 yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
@@ -115,7 +119,10 @@ class FolderFrames(FrameSource):
 
     def __init__(self, folder: Path):
         self.folder, self.name = Path(folder), str(folder)
-        files = sorted((p for p in self.folder.iterdir() if not p.name.startswith(".")), key=lambda p: natural_key(p.name))
+        files = sorted(
+            (p for p in self.folder.iterdir() if not p.name.startswith(".")),
+            key=lambda p: natural_key(p.name),
+        )
         for p in files:
             if p.is_dir() or p.suffix.lower() not in IMAGE_SUFFIXES:
                 raise InputError(f"{p}: not an image (frames/ must hold only images)")
@@ -134,7 +141,8 @@ class FolderFrames(FrameSource):
                 raise InputError(f"{p}: cannot read image")
             if img.shape[:2] != self._shape:
                 h, w = self._shape
-                raise InputError(f"{p}: size {img.shape[1]}x{img.shape[0]} differs from the first frame's {w}x{h}")
+                got = f"{img.shape[1]}x{img.shape[0]}"
+                raise InputError(f"{p}: size {got} differs from the first frame's {w}x{h}")
 
     @property
     def num_frames(self) -> int:
@@ -171,7 +179,9 @@ class Sequence:
         if not self.views:
             raise InputError(f"{self.name}: no views")
         if len(self.cameras) != len(self.views):
-            raise InputError(f"{self.name}: {len(self.views)} views but {len(self.cameras)} cameras")
+            raise InputError(
+                f"{self.name}: {len(self.views)} views but {len(self.cameras)} cameras"
+            )
         counts = [v.num_frames for v in self.views]
         if len(set(counts)) > 1:
             detail = ", ".join(f"{v.name}: {c}" for v, c in zip(self.views, counts, strict=True))
@@ -179,13 +189,14 @@ class Sequence:
         for view, cam in zip(self.views, self.cameras, strict=True):
             h, w = view.shape
             if (w, h) != cam.size:
-                raise InputError(
-                    f"{view.name}: frames are {w}x{h} but the camera says {cam.size[0]}x{cam.size[1]}"
-                )
+                cw, ch = cam.size
+                raise InputError(f"{view.name}: frames are {w}x{h} but the camera says {cw}x{ch}")
         if self.truth is not None:
             truth = np.asarray(self.truth, np.float64)
             if truth.ndim != 3 or truth.shape[1:] != (3, 3):
-                raise InputError(f"{self.name}: truth must be (T, 3, 3), got shape {list(truth.shape)}")
+                raise InputError(
+                    f"{self.name}: truth must be (T, 3, 3), got shape {list(truth.shape)}"
+                )
             if truth.shape[0] != counts[0]:
                 raise InputError(
                     f"{self.name}: truth has {truth.shape[0]} frames but the video has {counts[0]}"
@@ -273,7 +284,11 @@ def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
         raise InputError(f"{folder}: no init.json (not a sequence folder)")
     init = load_init(folder / "init.json", arm)
     cams = sorted(
-        (p for p in folder.iterdir() if p.is_dir() and p.name.startswith("cam") and p.name[3:].isdigit()),
+        (
+            p
+            for p in folder.iterdir()
+            if p.is_dir() and p.name.startswith("cam") and p.name[3:].isdigit()
+        ),
         key=lambda p: natural_key(p.name),
     )
     has_top = any((folder / n).exists() for n in VIDEO_NAMES) or (folder / "frames").exists()

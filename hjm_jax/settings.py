@@ -34,6 +34,10 @@ class Settings(NamedTuple):
     ar_ridge: float = 0.1  # ridge towards constant velocity, relative to the data's scale
     ar_max_root: float = 0.98  # the AR(2) recursion's roots are kept within this modulus
     max_speed: float = 80.0  # mm per frame: the predicted velocity is clipped to this norm
+    # With one view: gain on the predicted relative velocity along its optical axis. One view
+    # barely sees depth, so a depth velocity read off past estimates is mostly their drift,
+    # and extrapolating it makes the drift run away. Several views see depth: gain 1 there.
+    depth_velocity_gain: float = 0.0
     # Appearance: limb rectangle and colour histogram.
     arm_height: float = 10.0  # the seed's ArmHeight, px
     samples_along: int = 12
@@ -58,7 +62,7 @@ class Settings(NamedTuple):
     block_size: int = 4096
 
     def validate(self) -> Settings:
-        """Raise ValueError for a setting outside its domain; return self."""
+        """Raise ValueError for a setting outside its domain; return it hashable (tuples)."""
         if self.resampler not in RESAMPLERS:
             raise ValueError(f"resampler must be one of {RESAMPLERS}, got {self.resampler!r}")
         if self.velocity not in VELOCITY_MODELS:
@@ -74,7 +78,7 @@ class Settings(NamedTuple):
                 raise ValueError(f"{name} must be at least 1")
         if self.ar_history < 4:
             raise ValueError("ar_history must be at least 4 frames")
-        return self
+        return self._replace(sigma=tuple(float(v) for v in self.sigma))
 
     @property
     def num_bins(self) -> int:

@@ -31,7 +31,7 @@ from .base import scan_frames
 from .errors import InputError
 from .hjm_filter import make_hjm_filter
 from .io import write_joint_csv, write_json
-from .kinematics import joint_names
+from .joints import joint_names
 from .naive_filter import make_naive_filter
 from .sequence import Sequence
 from .settings import Settings
@@ -162,7 +162,9 @@ def _start(frame0, cameras, pose, *, settings, method, root, num_particles):
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC, donate_argnames=("state",))
-def _run_chunk(key, state, frames, frame_indices, valid, scene, *, settings, method, root, num_particles):
+def _run_chunk(
+    key, state, frames, frame_indices, valid, scene, *, settings, method, root, num_particles
+):
     """Filter one chunk of frames (C, V, H, W, 3) in one scan."""
     filt = _make_filter(scene, settings, method, root, num_particles)
     return scan_frames(filt.step, key, state, frames, frame_indices, valid)
@@ -227,7 +229,9 @@ def track(
     _, frame0 = next(chunks)
     timing["decode_s"] += time.perf_counter() - t_decode
     t0 = time.perf_counter()
-    scene, state = _start(jnp.asarray(frame0[0]), cameras, jnp.asarray(seq.init, jnp.float32), **static)
+    scene, state = _start(
+        jnp.asarray(frame0[0]), cameras, jnp.asarray(seq.init, jnp.float32), **static
+    )
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
     done = 1
@@ -243,7 +247,7 @@ def track(
         est, info = jax.device_get((est, info))
         timing["filter_s"] += time.perf_counter() - t0
         estimates.append(est[:n])
-        infos.append(jax.tree.map(lambda a: a[:n], info))
+        infos.append(jax.tree.map(lambda a, n=n: a[:n], info))
         done += n
         if progress:
             progress(n)
@@ -278,4 +282,3 @@ def _assemble_info(infos, particles, method, root, settings, seq, first) -> dict
         "similarity": similarity_of(best, settings, seq.num_views, weights),
         "lost": cat("lost", False).astype(bool),
     }
-

@@ -25,12 +25,22 @@ def random_camera(rng: np.random.Generator, skew: float = 0.0, distortion: bool 
     """A camera looking at the origin region from ~3.5 m, slightly rotated, with distortion."""
     R = rodrigues(rng.normal(0, 0.15, 3)) @ FRONT
     f = rng.uniform(600, 1400)
-    dist = [rng.normal(0, 0.15), rng.normal(0, 0.1), rng.normal(0, 0.002), rng.normal(0, 0.002), rng.normal(0, 0.02)]
+    dist = [
+        rng.normal(0, 0.15),
+        rng.normal(0, 0.1),
+        rng.normal(0, 0.002),
+        rng.normal(0, 0.002),
+        rng.normal(0, 0.02),
+    ]
     return camera_from_dict(
         {
             "width": 640,
             "height": 480,
-            "K": [[f, skew, rng.uniform(300, 340)], [0, f * rng.uniform(0.98, 1.02), rng.uniform(220, 260)], [0, 0, 1]],
+            "K": [
+                [f, skew, rng.uniform(300, 340)],
+                [0, f * rng.uniform(0.98, 1.02), rng.uniform(220, 260)],
+                [0, 0, 1],
+            ],
             "dist": dist if distortion else [0.0] * 5,
             "R": R.tolist(),
             "t": [rng.normal(0, 50), 1300 + rng.normal(0, 50), 3500 + rng.normal(0, 200)],
@@ -70,20 +80,30 @@ def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarra
     return np.stack([np.broadcast_to(shoulder, elbow.shape), elbow, wrist], 1)
 
 
-def small_camera() -> Camera:
-    """The SPEC camera at half resolution (320 x 240)."""
+def scaled_camera(scale: float = 0.5) -> Camera:
+    """The SPEC camera at `scale` times its 640 x 480 resolution."""
     d = dict(SPEC_CAMERA)
-    d.update(width=320, height=240, K=[[500.0, 0.0, 160.0], [0.0, 500.0, 120.0], [0.0, 0.0, 1.0]])
+    f, cx, cy = 1000.0 * scale, 320.0 * scale, 240.0 * scale
+    d.update(
+        width=round(640 * scale),
+        height=round(480 * scale),
+        K=[[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
+    )
     return camera_from_dict(d)
 
 
-def rendered_sequence(num_frames: int = 48, seed: int = 0):
-    """(frames (T, 240, 320, 3), camera, truth (T, 3, 3)) rendered by the package's renderer."""
+def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, scale: float = 0.5):
+    """(frames (T, H, W, 3), camera, truth (T, 3, 3)) rendered by the package's renderer."""
     from hjm_jax.render import Look, complete_body, procedural_background, render_view
 
     rng = np.random.default_rng(seed)
-    truth = swing_motion(num_frames, seed=seed)
-    cam = small_camera()
-    body = complete_body({"right_shoulder": truth[:, 0], "right_elbow": truth[:, 1], "right_wrist": truth[:, 2]})
-    frames = render_view(cam, body, background=procedural_background(240, 320, rng), look=Look.random(rng), rng=rng)
+    truth = swing_motion(num_frames, fps=fps, seed=seed)
+    cam = scaled_camera(scale)
+    body = complete_body(
+        {"right_shoulder": truth[:, 0], "right_elbow": truth[:, 1], "right_wrist": truth[:, 2]}
+    )
+    w, h = cam.size
+    frames = render_view(
+        cam, body, background=procedural_background(h, w, rng), look=Look.random(rng), rng=rng
+    )
     return frames, cam, truth

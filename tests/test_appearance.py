@@ -28,7 +28,9 @@ def test_rectangle_points_geometry_against_loop():
     want = []
     for i in range(5):
         for j in range(4):
-            want.append(np.array([10.0, 20.0]) + (i + 0.5) / 5 * d + 10.0 * ((j + 0.5) / 4 - 0.5) * n)
+            want.append(
+                np.array([10.0, 20.0]) + (i + 0.5) / 5 * d + 10.0 * ((j + 0.5) / 4 - 0.5) * n
+            )
     np.testing.assert_allclose(np.asarray(pts), np.array(want), atol=1e-4)
     assert np.all(np.asarray(w) > 0)
     # Kernel falls off across the limb: the centre columns weigh more than the edges.
@@ -51,11 +53,15 @@ def test_bilinear_sampling_against_loop_and_nearest():
         x1, y1 = min(x0 + 1, 63), min(y0 + 1, 47)
         fx, fy = x - x0, y - y0
         want = (
-            img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy)
-            + img[y1, x0] * (1 - fx) * fy + img[y1, x1] * fx * fy
+            img[y0, x0] * (1 - fx) * (1 - fy)
+            + img[y0, x1] * fx * (1 - fy)
+            + img[y1, x0] * (1 - fx) * fy
+            + img[y1, x1] * fx * fy
         )
         np.testing.assert_allclose(c, want, atol=2e-3)
-    near, _ = appearance.sample_image(jnp.asarray(img), size, jnp.array([[3.2, 4.7]]), interpolation="nearest")
+    near, _ = appearance.sample_image(
+        jnp.asarray(img), size, jnp.array([[3.2, 4.7]]), interpolation="nearest"
+    )
     np.testing.assert_array_equal(np.asarray(near)[0], img[5, 3].astype(np.float32))
 
 
@@ -63,7 +69,9 @@ def test_hard_histogram_against_numpy():
     rng = np.random.default_rng(2)
     col = rng.uniform(0, 255.99, (500, 3))
     w = rng.uniform(0.1, 1.0, 500)
-    h = np.asarray(appearance.hard_histogram(jnp.asarray(col, jnp.float32), jnp.asarray(w, jnp.float32), 8))
+    h = np.asarray(
+        appearance.hard_histogram(jnp.asarray(col, jnp.float32), jnp.asarray(w, jnp.float32), 8)
+    )
     want, _ = np.histogramdd(col, bins=(8, 8, 8), range=[(0, 256)] * 3, weights=w)
     np.testing.assert_allclose(h, want.reshape(-1) / w.sum(), atol=1e-6)
 
@@ -118,7 +126,9 @@ def _histogram_checks(col, w):
     hard = appearance.hard_histogram(col, w, 8)
     soft = appearance.soft_histogram(col, w, 8, 0.5)
     other = appearance.hard_histogram(jnp.flip(col, axis=1) * 0.5, w, 8)
-    bc_self = jnp.stack([appearance.bhattacharyya(hard, hard), appearance.bhattacharyya(soft, soft)])
+    bc_self = jnp.stack(
+        [appearance.bhattacharyya(hard, hard), appearance.bhattacharyya(soft, soft)]
+    )
     return hard, soft, bc_self, appearance.bhattacharyya(hard, other)
 
 

@@ -28,17 +28,23 @@ def test_matches_cv2_project_points(seed):
     rng = np.random.default_rng(seed)
     cam = random_camera(rng)
     pts = _points(rng)
-    ours = np.asarray(jax.vmap(project, in_axes=(None, 0))(to_device(cam), jnp.asarray(pts, jnp.float32))[0])
+    ours = np.asarray(
+        jax.vmap(project, in_axes=(None, 0))(to_device(cam), jnp.asarray(pts, jnp.float32))[0]
+    )
     np.testing.assert_allclose(ours, _cv2_pixels(cam, pts), atol=1e-3 * 10, rtol=0)
     # float64 NumPy path of the same formula: 1e-3 px.
-    np.testing.assert_allclose(project_points(cam, pts)[0], _cv2_pixels(cam, pts), atol=1e-3, rtol=0)
+    np.testing.assert_allclose(
+        project_points(cam, pts)[0], _cv2_pixels(cam, pts), atol=1e-3, rtol=0
+    )
 
 
 def test_float32_within_1e3_px_of_cv2_in_view():
     rng = np.random.default_rng(7)
     cam = random_camera(rng, distortion=True)
     pts = rng.normal([0, 0, 1300], [150, 100, 150], (500, 3))
-    ours = np.asarray(jax.vmap(project, in_axes=(None, 0))(to_device(cam), jnp.asarray(pts, jnp.float32))[0])
+    ours = np.asarray(
+        jax.vmap(project, in_axes=(None, 0))(to_device(cam), jnp.asarray(pts, jnp.float32))[0]
+    )
     # The float32 input itself rounds points by ~1e-4 mm; compare on the same rounded points.
     ref = _cv2_pixels(cam, pts.astype(np.float32).astype(np.float64))
     np.testing.assert_allclose(ours, ref, atol=1e-3, rtol=0)
@@ -67,7 +73,9 @@ def test_spec_example_pixel():
 
 def test_behind_camera_is_finite_and_flagged():
     cam = to_device(camera_from_dict(SPEC_CAMERA))
-    pts = jnp.array([[0.0, -3500.0, 1300.0], [0.0, -5000.0, 1300.0], [1e5, -3499.0, 0.0], [0.0, 0.0, 1300.0]])
+    pts = jnp.array(
+        [[0.0, -3500.0, 1300.0], [0.0, -5000.0, 1300.0], [1e5, -3499.0, 0.0], [0.0, 0.0, 1300.0]]
+    )
     px, ok = jax.vmap(project, in_axes=(None, 0))(cam, pts)
     assert np.all(np.isfinite(np.asarray(px)))
     assert list(np.asarray(ok)) == [False, False, False, True]

@@ -8,9 +8,9 @@ from hjm_jax.dynamics import (
     fit_ar2,
     init_velocity,
     predict_relative,
-    stabilise_ar2,
     propagate,
     relative_velocity,
+    stabilise_ar2,
     update_velocity,
 )
 
@@ -31,7 +31,9 @@ def test_propagate_mean_and_covariance():
 
 def test_relative_velocity():
     v = jnp.array([[1.0, 2, 3], [4, 5, 6], [10, 10, 10]])
-    np.testing.assert_allclose(np.asarray(relative_velocity(v, (-1, 0, 1))), [[1, 2, 3], [3, 3, 3], [6, 5, 4]])
+    np.testing.assert_allclose(
+        np.asarray(relative_velocity(v, (-1, 0, 1))), [[1, 2, 3], [3, 3, 3], [6, 5, 4]]
+    )
 
 
 def test_velocity_zero_then_finite_differences():
@@ -91,7 +93,9 @@ def test_ill_conditioned_fit_is_guarded():
     coef = np.asarray(fit_ar2(hist, jnp.int32(16), ridge=0.1))
     assert np.all(np.isfinite(coef))
     np.testing.assert_allclose(coef[..., 0], 1.0, atol=1e-6)  # falls back to constant velocity
-    pred = predict_relative(hist.at[0].set(1e6), jnp.int32(16), model="ar2", ridge=0.1, max_root=1.0, max_speed=80.0)
+    pred = predict_relative(
+        hist.at[0].set(1e6), jnp.int32(16), model="ar2", ridge=0.1, max_root=1.0, max_speed=80.0
+    )
     assert np.all(np.isfinite(np.asarray(pred)))
     assert float(jnp.linalg.norm(pred[0])) <= 80.0 + 1e-3
 

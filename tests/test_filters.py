@@ -116,7 +116,16 @@ def test_filters_flag_nothing_and_report_sane_diagnostics():
     x0, ys = simulate(5)
     state = filt.init(jax.random.PRNGKey(0), jnp.asarray(x0, jnp.float32))
     valid = jnp.ones(T, bool)
-    state, (est, info) = jax.jit(lambda s: scan_frames(filt.step, jax.random.PRNGKey(1), s, jnp.asarray(ys, jnp.float32), jnp.arange(1, T + 1), valid))(state)
+    state, (est, info) = jax.jit(
+        lambda s: scan_frames(
+            filt.step,
+            jax.random.PRNGKey(1),
+            s,
+            jnp.asarray(ys, jnp.float32),
+            jnp.arange(1, T + 1),
+            valid,
+        )
+    )(state)
     ess = np.asarray(info.ess)
     assert ess.shape == (T, K) and np.all((ess >= 1) & (ess <= 500 + 1e-3))
     assert np.all(np.isfinite(np.asarray(info.log_evidence)))
@@ -128,14 +137,18 @@ def test_padded_frames_leave_state_untouched():
     filt = make_hjm_filter(model, num_particles=64)
     x0, ys = simulate(1)
     state0 = filt.init(jax.random.PRNGKey(0), jnp.asarray(x0, jnp.float32))
-    run = jax.jit(lambda s, ys, ts, ok: scan_frames(filt.step, jax.random.PRNGKey(3), s, ys, ts, ok))
+    run = jax.jit(
+        lambda s, ys, ts, ok: scan_frames(filt.step, jax.random.PRNGKey(3), s, ys, ts, ok)
+    )
     ys = jnp.asarray(ys, jnp.float32)
     ts = jnp.arange(1, T + 1)
     full, (est_full, _) = run(state0, ys, ts, jnp.ones(T, bool))
     # First 9 frames, then the rest in a chunk padded with garbage frames.
     mid, (est_a, _) = run(state0, ys.at[9:].set(1e6), ts, jnp.arange(T) < 9)
     pad = jnp.concatenate([ys[9:], jnp.full((9, K, 3), -1e6, jnp.float32)])
-    end, (est_b, _) = run(mid, pad, jnp.concatenate([ts[9:], jnp.zeros(9, ts.dtype)]), jnp.arange(T) < 6)
+    end, (est_b, _) = run(
+        mid, pad, jnp.concatenate([ts[9:], jnp.zeros(9, ts.dtype)]), jnp.arange(T) < 6
+    )
     np.testing.assert_array_equal(np.asarray(est_full[:9]), np.asarray(est_a[:9]))
     np.testing.assert_array_equal(np.asarray(est_full[9:]), np.asarray(est_b[:6]))
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(end), strict=True):

@@ -6,7 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjm_jax.kinematics import bone_lengths, joint_names, sphere_project
+from hjm_jax.joints import bone_lengths, joint_names
+from hjm_jax.kinematics import sphere_project
 
 finite = st.floats(-2000, 2000, allow_nan=False, width=32)
 
@@ -15,7 +16,9 @@ finite = st.floats(-2000, 2000, allow_nan=False, width=32)
 @given(st.tuples(finite, finite, finite), st.tuples(finite, finite, finite), st.floats(50, 500))
 def test_sphere_projection_keeps_bone_length(point, centre, radius):
     point, centre = np.array(point, np.float32), np.array(centre, np.float32)
-    out = np.asarray(sphere_project(jnp.asarray(point), jnp.asarray(centre), jnp.float32(radius)), np.float64)
+    out = np.asarray(
+        sphere_project(jnp.asarray(point), jnp.asarray(centre), jnp.float32(radius)), np.float64
+    )
     assert np.all(np.isfinite(out))
     np.testing.assert_allclose(np.linalg.norm(out - centre), radius, rtol=1e-4)
     d = point.astype(np.float64) - centre
@@ -31,8 +34,8 @@ def test_sphere_projection_against_formula_loop():
         jnp.asarray(pts, jnp.float32), jnp.asarray(centre, jnp.float32), jnp.float32(290.0)
     )
     for p, o in zip(pts, np.asarray(out), strict=True):
-        l, m, n = p - centre
-        want = centre + np.array([l, m, n]) * 290.0 / np.sqrt(l * l + m * m + n * n)
+        ell, m, n = p - centre  # the seed's (l, m, n)
+        want = centre + np.array([ell, m, n]) * 290.0 / np.sqrt(ell * ell + m * m + n * n)
         np.testing.assert_allclose(o, want, rtol=1e-5, atol=1e-3)
 
 

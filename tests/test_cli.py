@@ -1,0 +1,182 @@
+"""The `hjm` command line, in process: outputs, summaries, and bad input as one line, exit 2."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_io import make_folder
+
+from hjm_jax import __version__
+from hjm_jax.cli import main
+from hjm_jax.io import read_joint_csv
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory, scene_sequence):
+    frames, cam, truth = scene_sequence
+    return make_folder(tmp_path_factory.mktemp("cli") / "seq", frames[:16], cam, truth[:16])
+
+
+def _one_line_error(capsys, argv, *, contains):
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and contains in err, err
+    assert "Traceback" not in err
+
+
+def test_track_and_eval(seq_dir, tmp_path, capsys):
+    out, info = tmp_path / "t.csv", tmp_path / "info.json"
+    assert (
+        main(
+            [
+                "track",
+                str(seq_dir),
+                "--out",
+                str(out),
+                "--particles",
+                "40",
+                "--root",
+                "fixed",
+                "--info",
+                str(info),
+            ]
+        )
+        == 0
+    )
+    printed = capsys.readouterr().out
+    assert "right_wrist" in printed and "mean mm" in printed  # truth present: the eval summary
+    joints = read_joint_csv(out)
+    assert joints.shape == (16, 3, 3)
+    assert json.loads(info.read_text())["root"] == "fixed"
+    assert (
+        main(
+            [
+                "eval",
+                str(out),
+                str(seq_dir / "truth.csv"),
+                "--camera",
+                str(seq_dir / "camera.json"),
+                "--json",
+            ]
+        )
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert set(result) == {"right_shoulder", "right_elbow", "right_wrist", "camera", "image"}
+    assert (
+        len(result["right_wrist"]["mean"]) == 3 and result["image"]["right_wrist"]["mean_px"] >= 0
+    )
+    # eq. (14): mean |error| over frames 1..T-1, independently.
+    truth = read_joint_csv(seq_dir / "truth.csv")
+    want = np.abs(joints[1:, 2] - truth[1:, 2]).mean(0)
+    np.testing.assert_allclose(result["right_wrist"]["mean"], want, atol=1e-9)
+
+
+def test_overlay_written(seq_dir, tmp_path, capsys):
+    import cv2
+
+    out, ov = tmp_path / "t.csv", tmp_path / "o.mp4"
+    assert (
+        main(
+            [
+                "track",
+                str(seq_dir),
+                "--out",
+                str(out),
+                "--particles",
+                "20",
+                "--root",
+                "fixed",
+                "--overlay",
+                str(ov),
+            ]
+        )
+        == 0
+    )
+    cap = cv2.VideoCapture(str(ov))
+    n = 0
+    while cap.grab():
+        n += 1
+    assert n == 16
+    assert not list(tmp_path.glob(".*tmp"))  # no temporary left behind
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert __version__ in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "extra,contains",
+    [
+        (["--particles", "0"], "--particles: must be at least 1"),
+        (["--particles", "-3"], "--particles"),
+        (["--particles", "2.5"], "--particles: must be a whole number"),
+        (["--method", "kalman"], "--method"),
+        (["--method", "naive"], "try --root fixed"),
+        (["--particles", "1000000000"], "GiB"),
+    ],
+)
+def test_bad_flags(seq_dir, tmp_path, capsys, extra, contains):
+    out = tmp_path / "t.csv"
+    _one_line_error(capsys, ["track", str(seq_dir), "--out", str(out), *extra], contains=contains)
+    assert not out.exists()
+
+
+def test_bad_outputs_change_nothing(seq_dir, tmp_path, capsys):
+    truth_before = (seq_dir / "truth.csv").read_bytes()
+    _one_line_error(
+        capsys,
+        ["track", str(seq_dir), "--out", str(seq_dir / "truth.csv")],
+        contains="is one of the inputs",
+    )
+    assert (seq_dir / "truth.csv").read_bytes() == truth_before
+    _one_line_error(
+        capsys,
+        ["track", str(seq_dir), "--out", str(tmp_path / "no" / "t.csv")],
+        contains="does not exist",
+    )
+    _one_line_error(capsys, ["track", str(seq_dir), "--out", str(tmp_path)], contains="is a folder")
+    same = str(tmp_path / "x.csv")
+    _one_line_error(
+        capsys, ["track", str(seq_dir), "--out", same, "--info", same], contains="same file"
+    )
+    _one_line_error(
+        capsys,
+        ["track", str(tmp_path / "missing"), "--out", str(tmp_path / "t.csv")],
+        contains="not a folder",
+    )
+    _one_line_error(
+        capsys,
+        ["eval", str(tmp_path / "a.csv"), str(seq_dir / "truth.csv")],
+        contains="a.csv: file not found",
+    )
+    _one_line_error(capsys, ["frobnicate"], contains="invalid choice")
+    _one_line_error(capsys, [], contains="a command is needed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_eval_length_mismatch(seq_dir, tmp_path, capsys):
+    lines = (seq_dir / "truth.csv").read_text().splitlines()
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines[:5]) + "\n")
+    _one_line_error(
+        capsys, ["eval", str(short), str(seq_dir / "truth.csv")], contains="has 4 frames"
+    )
+
+
+def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
+    code = (
+        "import sys\n"
+        "from hjm_jax.cli import main\n"
+        f"argv = ['track', {str(seq_dir)!r}, '--out', {str(tmp_path / 'o.csv')!r}]\n"
+        "rc = main(argv + ['--particles', 'x'])\n"
+        "assert rc == 2, rc\n"
+        "assert 'jax' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
