@@ -2,6 +2,10 @@
 
 Everything here is written for one region (one particle's rectangle); callers `vmap` it over
 particles and views. Pixel coordinates follow OpenCV: the centre of pixel (i, j) is (j, i).
+
+Frames live on the device as packed RGBA words, (H, W) uint32 with R in the low byte: one
+gather fetches a pixel's three channels (gathering three separate bytes costs ten times
+more on a CPU). `pack_rgb` makes them; `hjm_jax.sequence` packs on the host while decoding.
 """
 
 from __future__ import annotations
@@ -9,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Bool, Float, UInt8
+from jaxtyping import Array, Bool, Float, UInt8, UInt32
 
 # Histogram values live in [0, 256): channel value c falls in bin floor(c * bins / 256).
 _RANGE = 256.0
@@ -51,14 +55,27 @@ def square_points(
     return pts, w.reshape(-1)
 
 
+def pack_rgb(image: UInt8[Array, "... 3"]) -> UInt32[Array, "..."]:
+    """Pack RGB bytes into one uint32 per pixel (R | G << 8 | B << 16)."""
+    c = image.astype(jnp.uint32)
+    return c[..., 0] | (c[..., 1] << 8) | (c[..., 2] << 16)
+
+
+def unpack_rgb(words: UInt32[Array, "..."]) -> Float[Array, "... 3"]:
+    """Channels (float32, 0..255) of packed pixels."""
+    mask = jnp.uint32(255)
+    channels = [words & mask, (words >> 8) & mask, (words >> 16) & mask]
+    return jnp.stack(channels, -1).astype(jnp.float32)
+
+
 def sample_image(
-    image: UInt8[Array, "height width 3"],
+    image: UInt32[Array, "height width"],
     size: Float[Array, " 2"],
     points: Float[Array, "samples 2"],
     *,
     interpolation: str = "bilinear",
 ) -> tuple[Float[Array, "samples 3"], Bool[Array, " samples"]]:
-    """Colours (float32, 0..255) of `image` at sub-pixel `points`, and which are inside.
+    """Colours (float32, 0..255) of packed `image` at sub-pixel `points`, and which are inside.
 
     `size` is (width, height) of the view's valid area: a padded frame of a smaller view is
     sampled only within its own image.
@@ -69,10 +86,10 @@ def sample_image(
     x = jnp.clip(x, 0.0, w - 1.0)
     y = jnp.clip(y, 0.0, h - 1.0)
     width = image.shape[1]
-    flat = image.reshape(-1, 3)
+    flat = image.reshape(-1)
     if interpolation == "nearest":
         idx = jnp.round(y).astype(jnp.int32) * width + jnp.round(x).astype(jnp.int32)
-        return flat[idx].astype(jnp.float32), inside
+        return unpack_rgb(flat[idx]), inside
     x0f, y0f = jnp.floor(x), jnp.floor(y)
     fx, fy = (x - x0f)[:, None], (y - y0f)[:, None]
     x0 = x0f.astype(jnp.int32)
@@ -82,7 +99,7 @@ def sample_image(
     y1 = jnp.minimum(y0 + 1, (h - 1.0).astype(jnp.int32))
     # One fused gather of the four neighbours.
     idx = jnp.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1])
-    c = flat[idx].astype(jnp.float32)
+    c = unpack_rgb(flat[idx])
     top = c[0] * (1.0 - fx) + c[1] * fx
     bottom = c[2] * (1.0 - fx) + c[3] * fx
     return top * (1.0 - fy) + bottom * fy, inside
@@ -147,7 +164,7 @@ def bhattacharyya(p: Float[Array, " cells"], q: Float[Array, " cells"]) -> Float
 
 
 def region_histogram(
-    image: UInt8[Array, "height width 3"],
+    image: UInt32[Array, "height width"],
     size: Float[Array, " 2"],
     points: Float[Array, "samples 2"],
     weights: Float[Array, " samples"],

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float, UInt8
+from jaxtyping import Array, Float, UInt32
 
 from . import appearance
 from .base import ChainModel
@@ -51,17 +51,23 @@ def _size(camera: Camera) -> Float[Array, " 2"]:
     return jnp.stack([camera.width, camera.height])
 
 
-def _region_similarity(settings, image, camera, reference, points, weights, kind=None):
-    hist = appearance.region_histogram(
+def _histogram(settings, image, camera, points, weights, kind=None):
+    """A region's histogram; the soft one samples bilinearly so positions get gradients."""
+    kind = kind or settings.histogram
+    return appearance.region_histogram(
         image,
         _size(camera),
         points,
         weights,
         bins=settings.bins,
-        kind=kind or settings.histogram,
+        kind=kind,
         bandwidth=settings.bandwidth,
-        interpolation=settings.interpolation,
+        interpolation="bilinear" if kind == "soft" else settings.interpolation,
     )
+
+
+def _region_similarity(settings, image, camera, reference, points, weights, kind=None):
+    hist = _histogram(settings, image, camera, points, weights, kind)
     return appearance.bhattacharyya(hist, reference)
 
 
@@ -90,7 +96,7 @@ def patch_points(settings: Settings, camera: Camera, point, density: int = 1):
 
 def limb_similarity(
     settings: Settings,
-    image: UInt8[Array, "height width 3"],
+    image: UInt32[Array, "height width"],
     camera: Camera,
     reference: Float[Array, " cells"],
     start: Float[Array, " 3"],
@@ -105,7 +111,7 @@ def limb_similarity(
 
 def patch_similarity(
     settings: Settings,
-    image: UInt8[Array, "height width 3"],
+    image: UInt32[Array, "height width"],
     camera: Camera,
     reference: Float[Array, " cells"],
     point: Float[Array, " 3"],
@@ -119,33 +125,19 @@ def patch_similarity(
 
 def reference_histograms(
     settings: Settings,
-    frames: UInt8[Array, "views height width 3"],
+    frames: UInt32[Array, "views height width"],
     cameras: Camera,
     pose: Float[Array, "3 3"],
 ) -> Float[Array, "views 3 cells"]:
     """Reference histograms of the three regions in every view, from frame 0 and its pose."""
 
     def one_view(image, camera):
-        size = _size(camera)
         regions = [
             patch_points(settings, camera, pose[0], REFERENCE_DENSITY),
             limb_points(settings, camera, pose[0], pose[1], REFERENCE_DENSITY),
             limb_points(settings, camera, pose[1], pose[2], REFERENCE_DENSITY),
         ]
-        hists = [
-            appearance.region_histogram(
-                image,
-                size,
-                pts,
-                w,
-                bins=settings.bins,
-                kind=settings.histogram,
-                bandwidth=settings.bandwidth,
-                interpolation=settings.interpolation,
-            )
-            for pts, w, _ in regions
-        ]
-        return jnp.stack(hists)
+        return jnp.stack([_histogram(settings, image, camera, pts, w) for pts, w, _ in regions])
 
     return jax.vmap(one_view)(frames, cameras)
 

@@ -37,6 +37,16 @@ def _whole(flag: str, low: int = 1):
     return parse
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
 def _add_tracking_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=_whole("--particles"), default=200)
     p.add_argument("--method", choices=("hjm", "naive"), default="hjm")
@@ -67,6 +77,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera")
     p.add_argument("--json", action="store_true")
     p.add_argument("--arm", choices=("right", "left"), default="right")
+
+    p = sub.add_parser("synth", help="render a motion into a sequence folder with ground truth")
+    p.add_argument("motion", nargs="?")
+    p.add_argument("--out")
+    p.add_argument("--views", type=_whole("--views"), default=1)
+    p.add_argument("--seed", type=_whole("--seed", 0), default=0)
+    p.add_argument("--fps", type=_positive, default=60.0)
+    p.add_argument("--frames", type=_whole("--frames", 2), default=300)
+    p.add_argument("--background")
+    p.add_argument("--arm", choices=("right", "left"), default="right")
+    p.add_argument("--list", action="store_true", help="list the built-in motions")
+
+    p = sub.add_parser("demo", help="render, track and evaluate the embedded default")
+    p.add_argument("--out", default="hjm-demo")
     return parser
 
 
@@ -196,7 +220,48 @@ def cmd_eval(args) -> int:
     return 0
 
 
-COMMANDS = {"track": cmd_track, "eval": cmd_eval}
+def cmd_synth(args) -> int:
+    from .motions import BUILT_IN, built_in, read_motion
+
+    if args.list:
+        for name, (_, what) in BUILT_IN.items():
+            print(f"{name:<10}{what}")
+        return 0
+    if not args.motion:
+        raise InputError("synth: give a MOTION (a built-in name, see --list, or a motion file)")
+    if not args.out:
+        raise InputError("--out: the sequence folder to write is required")
+    from .synth import load_background, prepare_output_folder, synthesise
+
+    out = Path(args.out)
+    prepare_output_folder(out)
+    background = load_background(args.background) if args.background else None
+    if args.motion in BUILT_IN:
+        points = built_in(args.motion, args.frames, args.fps, args.seed)
+    else:
+        points = read_motion(args.motion, args.arm)
+    synthesise(
+        points,
+        out,
+        views=args.views,
+        seed=args.seed,
+        fps=args.fps,
+        background=background,
+        arm=args.arm,
+    )
+    frames = next(iter(points.values())).shape[0]
+    print(f"wrote {out}: {frames} frames, {args.views} view(s), {args.fps:g} fps")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run
+
+    run(args.out)
+    return 0
+
+
+COMMANDS = {"track": cmd_track, "eval": cmd_eval, "synth": cmd_synth, "demo": cmd_demo}
 
 
 def main(argv: Seq[str] | None = None) -> int:
@@ -206,7 +271,7 @@ def main(argv: Seq[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if args.command is None:
-            raise InputError("a command is needed: track, eval (see hjm --help)")
+            raise InputError("a command is needed: track, eval, synth, demo (see hjm --help)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # library warnings never reach the user's terminal
             return COMMANDS[args.command](args)

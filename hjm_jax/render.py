@@ -144,35 +144,33 @@ class ViewRenderer:
         z = np.maximum(x_cam[..., 2], 1.0)
         return x_cam[..., :2] / z[..., None] * self.f + self.origin, x_cam[..., 2]
 
-    def _capsule(self, img, a, b, ra, rb, base, stripe, stripes, phase, shade_dir):
+    def _capsule(self, img, a, b, ra, rb, base, stripe, stripes, phase):
         """Paint one capsule from a to b (canvas px) with radii ra, rb in place."""
-        lo = np.floor(np.minimum(a - max(ra, rb), b - max(ra, rb))).astype(int)
-        hi = np.ceil(np.maximum(a + max(ra, rb), b + max(ra, rb))).astype(int) + 1
+        r = max(ra, rb)
         cw, ch = self.canvas_size
-        x0, y0 = max(lo[0], 0), max(lo[1], 0)
-        x1, y1 = min(hi[0], cw), min(hi[1], ch)
+        x0, y0 = max(int(min(a[0], b[0]) - r), 0), max(int(min(a[1], b[1]) - r), 0)
+        x1, y1 = min(int(max(a[0], b[0]) + r) + 2, cw), min(int(max(a[1], b[1]) + r) + 2, ch)
         if x0 >= x1 or y0 >= y1:
             return
-        px = self.grid_x[y0:y1, x0:x1] - a[0]
-        py = self.grid_y[y0:y1, x0:x1] - a[1]
-        d = b - a
-        length2 = float(d @ d) + 1e-9
-        t = np.clip((px * d[0] + py * d[1]) / length2, 0.0, 1.0)
+        px = self.grid_x[y0:y1, x0:x1] - np.float32(a[0])
+        py = self.grid_y[y0:y1, x0:x1] - np.float32(a[1])
+        d = (b - a).astype(np.float32)
+        t = np.clip((px * d[0] + py * d[1]) * np.float32(1.0 / (float(d @ d) + 1e-9)), 0.0, 1.0)
         ex, ey = px - t * d[0], py - t * d[1]
         dist = np.sqrt(ex * ex + ey * ey)
-        radius = ra + t * (rb - ra)
+        radius = np.float32(ra) + t * np.float32(rb - ra)
         mask = dist <= radius
         if not mask.any():
             return
-        s = np.clip(dist / np.maximum(radius, 1e-6), 0.0, 1.0)
+        # Only the covered pixels: cylinder shading, lit from one side, and a texture fixed
+        # to the limb (stripes along it, offset by a band around it).
+        t, ex, ey, dist, radius = t[mask], ex[mask], ey[mask], dist[mask], radius[mask]
+        s = np.minimum(dist / np.maximum(radius, 1e-6), 1.0)
         side = np.sign(ex * -d[1] + ey * d[0])
-        # Cylinder shading with light from one side, and a texture fixed to the limb:
-        # stripes along it, broken by a band pattern around it.
-        shade = 0.5 + 0.5 * np.sqrt(1.0 - s * s) * (0.85 + 0.15 * side * shade_dir)
+        shade = 0.5 + 0.5 * np.sqrt(1.0 - s * s) * (0.85 + 0.15 * side)
         stripe_on = (np.floor(t * stripes + phase + 0.3 * np.round(side * s * 2)) % 2) == 1
-        colour = np.where(stripe_on[..., None], stripe, base) * shade[..., None]
-        region = img[y0:y1, x0:x1]
-        region[mask] = colour[mask]
+        colour = np.where(stripe_on[:, None], stripe, base).astype(np.float32) * shade[:, None]
+        img[y0:y1, x0:x1][mask] = colour
 
     def draw(self, body: dict[str, np.ndarray], look: Look, gain: float = 1.0) -> np.ndarray:
         """The ideal canvas of one frame: background and body, far to near, RGB float."""
@@ -206,7 +204,6 @@ class ViewRenderer:
                 look.stripe[tex] * gain,
                 look.stripes[tex],
                 0.37 * i,
-                1.0,
             )
         return img
 
@@ -216,8 +213,20 @@ class ViewRenderer:
             canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
         if noise > 0:
-            out = out + rng.normal(0.0, noise, out.shape).astype(np.float32)
-        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+            out += self.noise(rng, noise)
+        out += 0.5
+        np.clip(out, 0, 255, out=out)
+        return out.astype(np.uint8)
+
+    def noise(self, rng: np.random.Generator, std: float) -> np.ndarray:
+        """Gaussian sensor noise for one frame: a random shift of a bank of noise frames
+        (drawing a fresh full frame of normals costs more than the rest of the frame)."""
+        if getattr(self, "_bank", None) is None:
+            w, h = self.camera.size
+            self._bank = rng.standard_normal((4, h + 16, w + 16, 3), dtype=np.float32)
+        k, dy, dx = rng.integers(4), rng.integers(16), rng.integers(16)
+        w, h = self.camera.size
+        return std * self._bank[k, dy : dy + h, dx : dx + w]
 
 
 def procedural_background(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
@@ -248,10 +257,15 @@ def render_view(
     background: np.ndarray,
     look: Look,
     rng: np.random.Generator,
-    noise: float = 3.0,
+    noise: float = 2.5,
     drift: float = 0.0,
+    blur: bool = False,
 ) -> np.ndarray:
-    """All frames (T, H, W, 3) uint8 RGB of one view of a body given as {point: (T, 3)}."""
+    """All frames (T, H, W, 3) uint8 RGB of one view of a body given as {point: (T, 3)}.
+
+    `noise` is the sensor noise std (grey levels), `drift` the amplitude of a slow
+    illumination change, `blur` adds motion blur (the average of the pose at t and t - 1/2).
+    """
     view = ViewRenderer(camera, background)
     num = next(iter(body.values())).shape[0]
     w, h = camera.size
@@ -259,6 +273,10 @@ def render_view(
     phase = rng.uniform(0, 2 * np.pi)
     for t in range(num):
         gain = 1.0 + drift * np.sin(2 * np.pi * t / max(num, 1) + phase)
-        canvas = view.draw({k: v[t] for k, v in body.items()}, look, gain)
+        pose = {k: v[t] for k, v in body.items()}
+        canvas = view.draw(pose, look, gain)
+        if blur and t > 0:
+            half = {k: 0.5 * (v[t] + v[t - 1]) for k, v in body.items()}
+            canvas = 0.5 * (canvas + view.draw(half, look, gain))
         frames[t] = view.finish(canvas, rng, noise)
     return frames

@@ -36,7 +36,8 @@ class FrameSource:
     def shape(self) -> tuple[int, int]:
         raise NotImplementedError
 
-    def iter_frames(self) -> Iterator[np.ndarray]:
+    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
+        """RGB uint8 frames (H, W, 3), or RGBA (H, W, 4) when `rgba`."""
         raise NotImplementedError
 
 
@@ -61,8 +62,9 @@ class ArrayFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self.frames.shape[1], self.frames.shape[2]
 
-    def iter_frames(self) -> Iterator[np.ndarray]:
-        yield from self.frames
+    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
+        for f in self.frames:
+            yield cv2.cvtColor(f, cv2.COLOR_RGB2RGBA) if rgba else f
 
 
 class VideoFrames(FrameSource):
@@ -93,7 +95,8 @@ class VideoFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self._shape
 
-    def iter_frames(self) -> Iterator[np.ndarray]:
+    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
+        code = cv2.COLOR_BGR2RGBA if rgba else cv2.COLOR_BGR2RGB
         cap = cv2.VideoCapture(str(self.path))
         try:
             for t in range(self._count):
@@ -104,7 +107,7 @@ class VideoFrames(FrameSource):
                     )
                 if frame.shape[:2] != self._shape:
                     raise InputError(f"{self.path}: frame {t} changes size")
-                yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+                yield cv2.cvtColor(frame, code)
         finally:
             cap.release()
 
@@ -152,12 +155,15 @@ class FolderFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self._shape
 
-    def iter_frames(self) -> Iterator[np.ndarray]:
+    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
+        code = cv2.COLOR_BGR2RGBA if rgba else cv2.COLOR_BGR2RGB
         for p in self.files:
             img = _read_image(p)
             if img is None:
                 raise InputError(f"{p}: cannot read image")
-            yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            if img.shape[:2] != self._shape:
+                raise InputError(f"{p}: image changed size since the folder was loaded")
+            yield cv2.cvtColor(img, code)
 
 
 @dataclass
@@ -245,11 +251,20 @@ class Sequence:
         return max(v.shape[0] for v in self.views), max(v.shape[1] for v in self.views)
 
     def iter_frames(self) -> Iterator[np.ndarray]:
-        """(V, H, W, 3) uint8 per frame, views padded to `padded_shape`."""
+        """(V, H, W, 3) uint8 RGB per frame, views zero-padded to `padded_shape`."""
+        yield from self._iter(rgba=False)
+
+    def iter_packed(self) -> Iterator[np.ndarray]:
+        """(V, H, W) uint32 per frame, each pixel's RGBA bytes in one word (R lowest), the
+        tracker's device format; views zero-padded to `padded_shape`."""
+        for frame in self._iter(rgba=True):
+            yield frame.view("<u4")[..., 0]
+
+    def _iter(self, rgba: bool) -> Iterator[np.ndarray]:
         height, width = self.padded_shape
-        iters = [v.iter_frames() for v in self.views]
+        iters = [v.iter_frames(rgba) for v in self.views]
         for frames in zip(*iters, strict=True):
-            out = np.zeros((len(frames), height, width, 3), np.uint8)
+            out = np.zeros((len(frames), height, width, 4 if rgba else 3), np.uint8)
             for i, f in enumerate(frames):
                 out[i, : f.shape[0], : f.shape[1]] = f
             yield out

@@ -47,7 +47,7 @@ class Settings(NamedTuple):
     bins: int = 8  # per colour channel; the histogram has bins**3 cells
     bandwidth: float = 0.5  # soft-histogram kernel std, in bins
     histogram: str = "hard"  # used to weight particles; gradients always use the soft one
-    interpolation: str = "bilinear"
+    interpolation: str = "nearest"  # for weighting; the soft histogram path samples bilinearly
     # Likelihood: log p(z | x) = -likelihood_scale * sum over terms (1 - Bhattacharyya).
     likelihood_scale: float = 20.0
     patch_weight: float = 1.0  # weight of the shoulder's own patch term

@@ -171,8 +171,8 @@ def _run_chunk(
 
 
 def _chunks(seq: Sequence, chunk_size: int):
-    """Frame 0 alone, then (n, frames (chunk_size, V, H, W, 3)) chunks, the last zero-padded."""
-    frames = seq.iter_frames()
+    """Frame 0 alone, then (n, packed frames (chunk_size, V, H, W)) chunks, the last padded."""
+    frames = seq.iter_packed()
     yield 1, next(frames)[None]
     buf = []
     for f in frames:

@@ -38,12 +38,23 @@ def test_rectangle_points_geometry_against_loop():
     assert wr[0, 1] > wr[0, 0] and wr[0, 2] > wr[0, 3]
 
 
+def test_pack_matches_host_rgba_view():
+    import cv2
+
+    img = _image(9)
+    host = cv2.cvtColor(img, cv2.COLOR_RGB2RGBA).view("<u4")[..., 0]
+    packed = np.asarray(appearance.pack_rgb(jnp.asarray(img)))
+    np.testing.assert_array_equal(packed, host & 0xFFFFFF)
+    np.testing.assert_array_equal(np.asarray(appearance.unpack_rgb(jnp.asarray(host))), img)
+
+
 def test_bilinear_sampling_against_loop_and_nearest():
     img = _image()
     rng = np.random.default_rng(1)
     pts = rng.uniform([-2, -2], [66, 50], (300, 2))
     size = jnp.array([64.0, 48.0])
-    col, inside = appearance.sample_image(jnp.asarray(img), size, jnp.asarray(pts, jnp.float32))
+    packed = appearance.pack_rgb(jnp.asarray(img))
+    col, inside = appearance.sample_image(packed, size, jnp.asarray(pts, jnp.float32))
     col, inside = np.asarray(col), np.asarray(inside)
     for (x, y), c, ok in zip(pts, col, inside, strict=True):
         assert ok == (0 <= x <= 63 and 0 <= y <= 47)
@@ -60,7 +71,7 @@ def test_bilinear_sampling_against_loop_and_nearest():
         )
         np.testing.assert_allclose(c, want, atol=2e-3)
     near, _ = appearance.sample_image(
-        jnp.asarray(img), size, jnp.array([[3.2, 4.7]]), interpolation="nearest"
+        packed, size, jnp.array([[3.2, 4.7]]), interpolation="nearest"
     )
     np.testing.assert_array_equal(np.asarray(near)[0], img[5, 3].astype(np.float32))
 
@@ -144,7 +155,7 @@ def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
     # A smooth ramp from red (left) to blue (right) that the limb lies across.
     ramp = np.clip((np.arange(640) - 150) / 300.0, 0, 1)[None, :, None]
     img = (1 - ramp) * np.array([200, 40, 40]) + ramp * np.array([40, 40, 200])
-    img = jnp.asarray(np.broadcast_to(img, (480, 640, 3)).astype(np.uint8))
+    img = appearance.pack_rgb(jnp.asarray(np.broadcast_to(img, (480, 640, 3)).astype(np.uint8)))
     s = Settings(histogram="soft")
     shoulder = jnp.array([-200.0, 0.0, 1450.0])
     wrist = jnp.array([40.0, 0.0, 1450.0])
@@ -157,7 +168,7 @@ def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
 
 
 def test_vmapped_region_histogram_matches_loop_and_does_not_recompile():
-    img = jnp.asarray(_image(4, 120, 160))
+    img = appearance.pack_rgb(jnp.asarray(_image(4, 120, 160)))
     size = jnp.array([160.0, 120.0])
     rng = np.random.default_rng(5)
     starts = jnp.asarray(rng.uniform(10, 100, (16, 2)), jnp.float32)

@@ -1,0 +1,181 @@
+"""`hjm synth`: a motion rendered into a SPEC sequence folder with exact ground truth.
+
+Cameras are placed around the subject (view 0 in front, the others at growing angles to
+either side), each aimed at the motion's centre with a focal length that keeps the whole
+motion in view, a small skew and mild lens distortion, as real calibrations have.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ._cv import cv2
+from .calibration import Camera, camera_from_dict
+from .errors import InputError
+from .io import write_joint_csv
+from .joints import joint_names
+from .render import Look, complete_body, procedural_background, render_view
+
+WIDTH, HEIGHT = 640, 480
+
+
+def look_at(centre_of_camera: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World -> camera rotation (OpenCV axes: x right, y down, z forward), +z world up."""
+    z = target - centre_of_camera
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def place_cameras(points: np.ndarray, views: int, rng: np.random.Generator) -> list[Camera]:
+    """`views` cameras around points (N, 3) of the whole motion, all of it in view."""
+    centre = 0.5 * (points.min(0) + points.max(0))
+    cams = []
+    for v in range(views):
+        side = (-1) ** v * ((v + 1) // 2)  # 0, -1, +1, -2, +2, ...
+        azimuth = np.deg2rad(50.0 * side + rng.uniform(-8, 8))
+        distance = rng.uniform(3200.0, 4000.0)
+        height = centre[2] + rng.uniform(-150.0, 250.0)
+        position = centre + distance * np.array([np.sin(azimuth), -np.cos(azimuth), 0.0])
+        position[2] = height
+        R = look_at(position, centre)
+        t = -R @ position
+        x_cam = points @ R.T + t
+        ratio = x_cam[:, :2] / x_cam[:, 2:3]
+        f = min(0.42 * WIDTH / np.abs(ratio[:, 0]).max(), 0.42 * HEIGHT / np.abs(ratio[:, 1]).max())
+        f = float(np.clip(f, 350.0, 2500.0))
+        K = [
+            [f, rng.uniform(-1.0, 1.0), WIDTH / 2 + rng.uniform(-8, 8)],
+            [0.0, f * rng.uniform(0.99, 1.01), HEIGHT / 2 + rng.uniform(-8, 8)],
+            [0.0, 0.0, 1.0],
+        ]
+        dist = [
+            rng.uniform(-0.15, 0.05),
+            rng.uniform(-0.05, 0.05),
+            rng.normal(0, 5e-4),
+            rng.normal(0, 5e-4),
+            0.0,
+        ]
+        cams.append(
+            camera_from_dict(
+                {
+                    "width": WIDTH,
+                    "height": HEIGHT,
+                    "K": K,
+                    "dist": dist,
+                    "R": R.tolist(),
+                    "t": t.tolist(),
+                }
+            )
+        )
+    return cams
+
+
+def load_background(path: str | os.PathLike) -> np.ndarray:
+    """A user photograph as RGB uint8 (validated)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"--background {path}: file not found")
+    img = cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"--background {path}: cannot read image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _view_background(photo: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    if photo is None:
+        return procedural_background(HEIGHT, WIDTH, rng)
+    h, w = photo.shape[:2]
+    ch, cw = int(h * rng.uniform(0.75, 1.0)), int(w * rng.uniform(0.75, 1.0))
+    y, x = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
+    return np.ascontiguousarray(photo[y : y + ch, x : x + cw])
+
+
+def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
+    h, w = frames.shape[1:3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not writer.isOpened():
+        raise InputError(f"{path}: cannot write an mp4v video")
+    try:
+        for f in frames:
+            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+
+
+def prepare_output_folder(out: Path, flag: str = "--out") -> None:
+    """Refuse to replace a folder that is not ours to replace."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{flag} {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "init.json").is_file():
+        raise InputError(f"{flag} {out}: exists, is not empty and is not a sequence folder")
+    if not out.parent.exists():
+        raise InputError(f"{flag} {out}: folder {out.parent} does not exist")
+
+
+def replace_folder(tmp: Path, out: Path) -> None:
+    """Move the finished folder `tmp` to `out`, replacing an earlier sequence there."""
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+        os.replace(out, old / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def synthesise(
+    points: dict[str, np.ndarray],
+    out: str | os.PathLike,
+    *,
+    views: int = 1,
+    seed: int = 0,
+    fps: float = 60.0,
+    background: np.ndarray | None = None,
+    arm: str = "right",
+    noise: float = 2.5,
+    drift: float = 0.04,
+    blur: bool = False,
+) -> Path:
+    """Render `points` ({name: (T, 3)} world mm, +z up) into the sequence folder `out`."""
+    out = Path(out)
+    prepare_output_folder(out)
+    rng = np.random.default_rng(seed)
+    body = complete_body(points, arm)
+    truth = np.stack([body[n] for n in joint_names(arm)], 1)
+    everything = np.concatenate([v for v in body.values()], 0)
+    cameras = place_cameras(everything, views, rng)
+    look = Look.random(rng)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        dirs = [tmp] if views == 1 else [tmp / f"cam{v}" for v in range(views)]
+        for d, cam in zip(dirs, cameras, strict=True):
+            d.mkdir(exist_ok=True)
+            frames = render_view(
+                cam,
+                body,
+                background=_view_background(background, rng),
+                look=look,
+                rng=rng,
+                noise=noise,
+                drift=drift,
+                blur=blur,
+            )
+            write_video(d / "video.mp4", frames, fps)
+            (d / "camera.json").write_text(json.dumps(cam.to_dict(), indent=1) + "\n")
+        init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names(arm))}
+        (tmp / "init.json").write_text(json.dumps(init, indent=1) + "\n")
+        write_joint_csv(tmp / "truth.csv", truth, arm)
+        replace_folder(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
