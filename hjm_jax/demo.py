@@ -110,25 +110,26 @@ def run(
 
 def format_summary(s: dict) -> str:
     ev, still = s["evaluation"], s["do_nothing"]
+    head = ("joint", "axis", "Mean mm", "Std mm", "do-nothing", "seed Table 1")
+    row = "  {:<7}{:<5}{:>9}{:>8}{:>12}{:>14}"
     lines = [
         f"hjm demo: '{s['motion']}' motion, {s['frames']} frames at 640x480, HJM filter, "
         f"N=200 per joint, shoulder tracked",
-        f"  {s['ms_per_frame']:.2f} ms/frame (first call with compilation {s['first_call_s']:.1f} s; "
-        f"rendering {s['synth_s']:.1f} s)",
+        f"  {s['ms_per_frame']:.2f} ms/frame (first call with compilation "
+        f"{s['first_call_s']:.1f} s; rendering {s['synth_s']:.1f} s)",
         "",
-        f"  {'joint':<7}{'axis':<5}{'Mean mm':>9}{'Std mm':>8}{'do-nothing':>12}{'seed Table 1':>14}",
+        row.format(*head),
     ]
     for joint in ("wrist", "elbow"):
         r, b = ev[f"right_{joint}"], still[f"right_{joint}"]
         for a, axis in enumerate("xyz"):
             seed = SEED_TABLE1_WRIST[axis] if joint == "wrist" else None
             seed_txt = f"{seed[0]:.2f}/{seed[1]:.2f}" if seed else ""
-            lines.append(
-                f"  {joint:<7}{axis:<5}{r['mean'][a]:>9.2f}{r['std'][a]:>8.2f}{b['mean'][a]:>12.2f}{seed_txt:>14}"
-            )
-        lines.append(f"  {joint:<7}{'3d':<5}{r['mean_3d']:>9.2f}{'':>8}{b['mean_3d']:>12.2f}")
+            m, sd, base = (f"{v:.2f}" for v in (r["mean"][a], r["std"][a], b["mean"][a]))
+            lines.append(row.format(joint, axis, m, sd, base, seed_txt))
+        lines.append(row.format(joint, "3d", f"{r['mean_3d']:.2f}", "", f"{b['mean_3d']:.2f}", ""))
     lines.append(
-        "  (seed Table 1: HumanEva video, 400 particles with the shoulder fixed; comparable in kind only)"
+        "  (seed Table 1: HumanEva video, 400 particles, shoulder fixed; comparable in kind only)"
     )
     lines.append("wrote:")
     return "\n".join(lines)

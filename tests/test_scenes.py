@@ -9,7 +9,7 @@ from helpers import random_camera
 
 from hjm_jax import motions
 from hjm_jax.cli import main
-from hjm_jax.render import Look, ViewRenderer
+from hjm_jax.render import ViewRenderer
 from hjm_jax.sequence import load_sequence
 
 
@@ -31,7 +31,6 @@ def test_rendered_joint_lands_on_the_projected_pixel(seed):
     rng = np.random.default_rng(seed)
     cam = random_camera(rng, skew=rng.uniform(-4, 4))
     view = ViewRenderer(cam, np.zeros((480, 640, 3), np.uint8))
-    look = Look(np.full((4, 3), 255.0), np.full((4, 3), 255.0), np.ones(4), np.full(3, 255.0))
     for _ in range(4):
         point = rng.normal([0, 0, 1300], [250, 150, 200])
         want = _cv2_with_skew(cam, point[None])[0]
