@@ -36,9 +36,24 @@ class FrameSource:
     def shape(self) -> tuple[int, int]:
         raise NotImplementedError
 
+    # The channel order `iter_raw` yields: "rgb" or "bgr".
+    order = "rgb"
+
+    def iter_raw(self) -> Iterator[np.ndarray]:
+        """Frames (H, W, 3) uint8 in the source's own channel order (`order`)."""
+        raise NotImplementedError
+
     def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
         """RGB uint8 frames (H, W, 3), or RGBA (H, W, 4) when `rgba`."""
-        raise NotImplementedError
+        code = self.conversion(rgba=rgba)
+        for frame in self.iter_raw():
+            yield frame if code is None else cv2.cvtColor(frame, code)
+
+    def conversion(self, rgba: bool) -> int | None:
+        """The cv2.cvtColor code from `iter_raw` frames to RGB (or RGBA); None if none."""
+        if self.order == "rgb":
+            return cv2.COLOR_RGB2RGBA if rgba else None
+        return cv2.COLOR_BGR2RGBA if rgba else cv2.COLOR_BGR2RGB
 
 
 class ArrayFrames(FrameSource):
@@ -62,9 +77,8 @@ class ArrayFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self.frames.shape[1], self.frames.shape[2]
 
-    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
-        for f in self.frames:
-            yield cv2.cvtColor(f, cv2.COLOR_RGB2RGBA) if rgba else f
+    def iter_raw(self) -> Iterator[np.ndarray]:
+        yield from self.frames
 
 
 class VideoFrames(FrameSource):
@@ -95,8 +109,9 @@ class VideoFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self._shape
 
-    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
-        code = cv2.COLOR_BGR2RGBA if rgba else cv2.COLOR_BGR2RGB
+    order = "bgr"
+
+    def iter_raw(self) -> Iterator[np.ndarray]:
         cap = cv2.VideoCapture(str(self.path))
         try:
             for t in range(self._count):
@@ -107,7 +122,7 @@ class VideoFrames(FrameSource):
                     )
                 if frame.shape[:2] != self._shape:
                     raise InputError(f"{self.path}: frame {t} changes size")
-                yield cv2.cvtColor(frame, code)
+                yield frame
         finally:
             cap.release()
 
@@ -155,15 +170,16 @@ class FolderFrames(FrameSource):
     def shape(self) -> tuple[int, int]:
         return self._shape
 
-    def iter_frames(self, rgba: bool = False) -> Iterator[np.ndarray]:
-        code = cv2.COLOR_BGR2RGBA if rgba else cv2.COLOR_BGR2RGB
+    order = "bgr"
+
+    def iter_raw(self) -> Iterator[np.ndarray]:
         for p in self.files:
             img = _read_image(p)
             if img is None:
                 raise InputError(f"{p}: cannot read image")
             if img.shape[:2] != self._shape:
                 raise InputError(f"{p}: image changed size since the folder was loaded")
-            yield cv2.cvtColor(img, code)
+            yield img
 
 
 @dataclass
@@ -260,6 +276,40 @@ class Sequence:
         for frame in self._iter(rgba=True):
             yield frame.view("<u4")[..., 0]
 
+    def packed_chunks(self, size: int) -> Iterator[tuple[int, np.ndarray]]:
+        """(n, chunk) pairs: frame 0 alone (n = 1), then `size` frames at a time, the last
+        chunk zero-padded; chunk is (size, V, H, W) uint32, 64-byte aligned so that
+        `jax.device_put` on a CPU uses it in place instead of copying it. Each frame is
+        converted straight into the chunk (one pass over its pixels)."""
+        height, width = self.padded_shape
+        codes = [v.conversion(rgba=True) for v in self.views]
+        padded = any(v.shape != (height, width) for v in self.views)
+        frames = zip(*(v.iter_raw() for v in self.views), strict=True)
+        for n in (1, size):
+            while True:
+                chunk = aligned_empty((n, self.num_views, height, width), np.uint32)
+                if padded:
+                    chunk.fill(0)
+                count = 0
+                for views in frames:
+                    for v, (f, code) in enumerate(zip(views, codes, strict=True)):
+                        h, w = f.shape[:2]
+                        dst = chunk[count, v].view(np.uint8).reshape(height, width, 4)
+                        if (h, w) == (height, width):
+                            cv2.cvtColor(f, code, dst=dst)
+                        else:
+                            dst[:h, :w] = cv2.cvtColor(f, code)
+                    count += 1
+                    if count == n:
+                        break
+                if count == 0:
+                    return
+                if count < n:
+                    chunk[count:] = 0
+                yield count, chunk
+                if count < n or n == 1:
+                    break
+
     def _iter(self, rgba: bool) -> Iterator[np.ndarray]:
         height, width = self.padded_shape
         iters = [v.iter_frames(rgba) for v in self.views]
@@ -268,6 +318,14 @@ class Sequence:
             for i, f in enumerate(frames):
                 out[i, : f.shape[0], : f.shape[1]] = f
             yield out
+
+
+def aligned_empty(shape: tuple[int, ...], dtype, alignment: int = 64) -> np.ndarray:
+    """An uninitialised array whose data starts on an `alignment`-byte boundary."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.empty(nbytes + alignment, np.uint8)
+    offset = (-raw.ctypes.data) % alignment
+    return raw[offset : offset + nbytes].view(dtype).reshape(shape)
 
 
 def _frame_source(folder: Path) -> FrameSource:

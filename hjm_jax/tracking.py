@@ -170,22 +170,6 @@ def _run_chunk(
     return scan_frames(filt.step, key, state, frames, frame_indices, valid)
 
 
-def _chunks(seq: Sequence, chunk_size: int):
-    """Frame 0 alone, then (n, packed frames (chunk_size, V, H, W)) chunks, the last padded."""
-    frames = seq.iter_packed()
-    yield 1, next(frames)[None]
-    buf = []
-    for f in frames:
-        buf.append(f)
-        if len(buf) == chunk_size:
-            yield chunk_size, np.stack(buf)
-            buf = []
-    if buf:
-        n = len(buf)
-        buf.extend([np.zeros_like(buf[0])] * (chunk_size - n))
-        yield n, np.stack(buf)
-
-
 def track(
     seq: Sequence,
     particles: int = 200,
@@ -225,33 +209,51 @@ def track(
     timing = {"decode_s": 0.0, "filter_s": 0.0, "compile_s": 0.0}
     done = 0
     t_decode = time.perf_counter()
-    chunks = _chunks(seq, chunk_size)
+    chunks = seq.packed_chunks(chunk_size)
     _, frame0 = next(chunks)
     timing["decode_s"] += time.perf_counter() - t_decode
     t0 = time.perf_counter()
+    # device_put of an aligned host array is zero-copy on a CPU; each chunk is a fresh
+    # buffer, so nothing overwrites frames a dispatched computation may still read.
     scene, state = _start(
-        jnp.asarray(frame0[0]), cameras, jnp.asarray(seq.init, jnp.float32), **static
+        jax.device_put(frame0)[0], cameras, jnp.asarray(seq.init, jnp.float32), **static
     )
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
     done = 1
     if progress:
         progress(1)
+    # Dispatch is asynchronous: the next chunk is decoded while the current one computes,
+    # and a chunk's results are fetched only after the next has been dispatched.
+    pending = None
+
+    def collect(pending):
+        n, est, info = pending
+        est, info = jax.device_get((est, info))
+        estimates.append(est[:n])
+        infos.append(jax.tree.map(lambda a: a[:n], info))
+        if progress:
+            progress(n)
+
     t_decode = time.perf_counter()
     for n, frames in chunks:
         timing["decode_s"] += time.perf_counter() - t_decode
         t0 = time.perf_counter()
         ts = np.arange(done, done + chunk_size, dtype=np.int32)
         valid = np.arange(chunk_size) < n
-        state, (est, info) = _run_chunk(key, state, jnp.asarray(frames), ts, valid, scene, **static)
-        est, info = jax.device_get((est, info))
+        state, (est, info) = _run_chunk(
+            key, state, jax.device_put(frames), ts, valid, scene, **static
+        )
+        if pending is not None:
+            collect(pending)
+        pending = (n, est, info)
         timing["filter_s"] += time.perf_counter() - t0
-        estimates.append(est[:n])
-        infos.append(jax.tree.map(lambda a, n=n: a[:n], info))
         done += n
-        if progress:
-            progress(n)
         t_decode = time.perf_counter()
+    if pending is not None:
+        t0 = time.perf_counter()
+        collect(pending)
+        timing["filter_s"] += time.perf_counter() - t0
     joints = _assemble(seq.init, estimates, first)
     info = _assemble_info(infos, particles, method, root, settings, seq, first)
     timing["frames"] = seq.num_frames
