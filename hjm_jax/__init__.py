@@ -22,6 +22,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "track": "hjm_jax.tracking",
     "Track": "hjm_jax.tracking",
+    "track_batch": "hjm_jax.tracking",
 }
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "load_camera",
     "load_sequence",
     "track",
+    "track_batch",
 ]
 
 

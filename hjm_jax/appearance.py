@@ -26,33 +26,38 @@ def rectangle_points(
     height: float,
     n_along: int,
     n_across: int,
-) -> tuple[Float[Array, "samples 2"], Float[Array, " samples"]]:
-    """Sample points and kernel weights of the limb rectangle from `start` to `end`.
+) -> tuple[Float[Array, " samples"], Float[Array, " samples"], Float[Array, " samples"]]:
+    """Sample points (xs, ys) and kernel weights of the limb rectangle from `start` to `end`.
 
     The rectangle's length is the distance between the two projections and its height the
     seed's ArmHeight. Samples sit at cell centres of an n_along x n_across grid; their weights
     fall off across the limb (Epanechnikov), the region-based weighted histogram's kernel.
+    x and y are kept as separate arrays: a trailing axis of size 2 vectorises badly on a CPU.
     """
     d = end - start
     length = jnp.sqrt(jnp.sum(d * d) + 1e-12)
-    u = jnp.where(length > 1e-3, d / length, jnp.array([1.0, 0.0], d.dtype))
-    n = jnp.stack([-u[1], u[0]])
-    a = (jnp.arange(n_along, dtype=d.dtype) + 0.5) / n_along
-    b = (jnp.arange(n_across, dtype=d.dtype) + 0.5) / n_across - 0.5
-    pts = start + a[:, None, None] * d + (height * b)[None, :, None] * n
+    ok = length > 1e-3
+    nx = jnp.where(ok, -d[1] / length, 0.0)
+    ny = jnp.where(ok, d[0] / length, 1.0)
+    a = ((jnp.arange(n_along, dtype=d.dtype) + 0.5) / n_along)[:, None]
+    b = ((jnp.arange(n_across, dtype=d.dtype) + 0.5) / n_across - 0.5)[None, :]
+    xs = start[0] + a * d[0] + (height * b) * nx
+    ys = start[1] + a * d[1] + (height * b) * ny
     w = jnp.broadcast_to(1.0 - (2.0 * b) ** 2 + 1.0 / n_across, (n_along, n_across))
-    return pts.reshape(-1, 2), w.reshape(-1)
+    return xs.reshape(-1), ys.reshape(-1), w.reshape(-1)
 
 
 def square_points(
     centre: Float[Array, " 2"], *, side: float, n: int
-) -> tuple[Float[Array, "samples 2"], Float[Array, " samples"]]:
-    """Sample points of an axis-aligned square around `centre`, weights peaked at the centre."""
+) -> tuple[Float[Array, " samples"], Float[Array, " samples"], Float[Array, " samples"]]:
+    """Sample points (xs, ys) of an axis-aligned square around `centre`, weights peaked at
+    the centre."""
     g = (jnp.arange(n, dtype=centre.dtype) + 0.5) / n - 0.5
-    gx, gy = jnp.meshgrid(g, g)
-    pts = centre + side * jnp.stack([gx.reshape(-1), gy.reshape(-1)], -1)
+    gx, gy = g[None, :], g[:, None]
+    xs = jnp.broadcast_to(centre[0] + side * gx, (n, n))
+    ys = jnp.broadcast_to(centre[1] + side * gy, (n, n))
     w = (1.0 - (2.0 * gx) ** 2 + 1.0 / n) * (1.0 - (2.0 * gy) ** 2 + 1.0 / n)
-    return pts, w.reshape(-1)
+    return xs.reshape(-1), ys.reshape(-1), w.reshape(-1)
 
 
 def pack_rgb(image: UInt8[Array, "... 3"]) -> UInt32[Array, "..."]:
@@ -68,28 +73,47 @@ def unpack_rgb(words: UInt32[Array, "..."]) -> Float[Array, "... 3"]:
     return jnp.stack(channels, -1).astype(jnp.float32)
 
 
-def sample_image(
+def _inside(size, xs, ys):
+    w, h = size[0], size[1]
+    return (xs >= 0.0) & (ys >= 0.0) & (xs <= w - 1.0) & (ys <= h - 1.0)
+
+
+def sample_words(
     image: UInt32[Array, "height width"],
     size: Float[Array, " 2"],
-    points: Float[Array, "samples 2"],
-    *,
-    interpolation: str = "bilinear",
-) -> tuple[Float[Array, "samples 3"], Bool[Array, " samples"]]:
-    """Colours (float32, 0..255) of packed `image` at sub-pixel `points`, and which are inside.
+    xs: Float[Array, " samples"],
+    ys: Float[Array, " samples"],
+) -> tuple[UInt32[Array, " samples"], Bool[Array, " samples"]]:
+    """Packed pixels nearest to (xs, ys), and which samples are inside the view.
 
     `size` is (width, height) of the view's valid area: a padded frame of a smaller view is
     sampled only within its own image.
     """
+    inside = _inside(size, xs, ys)
+    col = jnp.round(jnp.clip(xs, 0.0, size[0] - 1.0)).astype(jnp.int32)
+    row = jnp.round(jnp.clip(ys, 0.0, size[1] - 1.0)).astype(jnp.int32)
+    # Clipped above, so the gather needs no bounds handling of its own.
+    return image.reshape(-1).at[row * image.shape[1] + col].get(mode="promise_in_bounds"), inside
+
+
+def sample_image(
+    image: UInt32[Array, "height width"],
+    size: Float[Array, " 2"],
+    xs: Float[Array, " samples"],
+    ys: Float[Array, " samples"],
+    *,
+    interpolation: str = "bilinear",
+) -> tuple[Float[Array, "samples 3"], Bool[Array, " samples"]]:
+    """Colours (float32, 0..255) of packed `image` at sub-pixel (xs, ys), and which are inside."""
+    if interpolation == "nearest":
+        words, inside = sample_words(image, size, xs, ys)
+        return unpack_rgb(words), inside
     w, h = size[0], size[1]
-    x, y = points[:, 0], points[:, 1]
-    inside = (x >= 0.0) & (y >= 0.0) & (x <= w - 1.0) & (y <= h - 1.0)
-    x = jnp.clip(x, 0.0, w - 1.0)
-    y = jnp.clip(y, 0.0, h - 1.0)
+    inside = _inside(size, xs, ys)
+    x = jnp.clip(xs, 0.0, w - 1.0)
+    y = jnp.clip(ys, 0.0, h - 1.0)
     width = image.shape[1]
     flat = image.reshape(-1)
-    if interpolation == "nearest":
-        idx = jnp.round(y).astype(jnp.int32) * width + jnp.round(x).astype(jnp.int32)
-        return unpack_rgb(flat[idx]), inside
     x0f, y0f = jnp.floor(x), jnp.floor(y)
     fx, fy = (x - x0f)[:, None], (y - y0f)[:, None]
     x0 = x0f.astype(jnp.int32)
@@ -116,12 +140,26 @@ def bin_index(colours: Float[Array, "samples 3"], bins: int) -> jax.Array:
     return (per[:, 0] * bins + per[:, 1]) * bins + per[:, 2]
 
 
+def word_bins(words: UInt32[Array, " samples"], bins: int) -> jax.Array:
+    """`bin_index` of packed integer pixels, in integer arithmetic: floor(c * bins / 256)
+    is (c * bins) >> 8 exactly for c in 0..255."""
+    per = [(((words >> shift) & jnp.uint32(255)) * jnp.uint32(bins)) >> 8 for shift in (0, 8, 16)]
+    return ((per[0] * bins + per[1]) * bins + per[2]).astype(jnp.int32)
+
+
+def histogram_of_bins(
+    cells: jax.Array, weights: Float[Array, " samples"], num_cells: int
+) -> Float[Array, " cells"]:
+    """Weighted histogram of cell indices (all in range), normalised to sum 1 (0 if empty)."""
+    hist = jnp.zeros(num_cells, weights.dtype).at[cells].add(weights, mode="promise_in_bounds")
+    return _normalise(hist)
+
+
 def hard_histogram(
     colours: Float[Array, "samples 3"], weights: Float[Array, " samples"], bins: int
 ) -> Float[Array, " cells"]:
     """Weighted joint RGB histogram with bins^3 cells, normalised to sum 1 (0 if empty)."""
-    hist = jnp.zeros(bins**3, weights.dtype).at[bin_index(colours, bins)].add(weights)
-    return _normalise(hist)
+    return histogram_of_bins(bin_index(colours, bins), weights, bins**3)
 
 
 def soft_assignment(
@@ -166,7 +204,8 @@ def bhattacharyya(p: Float[Array, " cells"], q: Float[Array, " cells"]) -> Float
 def region_histogram(
     image: UInt32[Array, "height width"],
     size: Float[Array, " 2"],
-    points: Float[Array, "samples 2"],
+    xs: Float[Array, " samples"],
+    ys: Float[Array, " samples"],
     weights: Float[Array, " samples"],
     *,
     bins: int,
@@ -174,8 +213,12 @@ def region_histogram(
     bandwidth: float = 0.5,
     interpolation: str = "bilinear",
 ) -> Float[Array, " cells"]:
-    """Histogram of the pixels at `points` (samples outside the view get no weight)."""
-    colours, inside = sample_image(image, size, points, interpolation=interpolation)
+    """Histogram of the pixels at (xs, ys) (samples outside the view get no weight)."""
+    if kind == "hard" and interpolation == "nearest":
+        # The fast path: packed words straight to bins in integer arithmetic.
+        words, inside = sample_words(image, size, xs, ys)
+        return histogram_of_bins(word_bins(words, bins), jnp.where(inside, weights, 0.0), bins**3)
+    colours, inside = sample_image(image, size, xs, ys, interpolation=interpolation)
     weights = jnp.where(inside, weights, 0.0)
     if kind == "soft":
         return soft_histogram(colours, weights, bins, bandwidth)

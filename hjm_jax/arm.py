@@ -51,13 +51,14 @@ def _size(camera: Camera) -> Float[Array, " 2"]:
     return jnp.stack([camera.width, camera.height])
 
 
-def _histogram(settings, image, camera, points, weights, kind=None):
+def _histogram(settings, image, camera, xs, ys, weights, kind=None):
     """A region's histogram; the soft one samples bilinearly so positions get gradients."""
     kind = kind or settings.histogram
     return appearance.region_histogram(
         image,
         _size(camera),
-        points,
+        xs,
+        ys,
         weights,
         bins=settings.bins,
         kind=kind,
@@ -66,32 +67,33 @@ def _histogram(settings, image, camera, points, weights, kind=None):
     )
 
 
-def _region_similarity(settings, image, camera, reference, points, weights, kind=None):
-    hist = _histogram(settings, image, camera, points, weights, kind)
+def _region_similarity(settings, image, camera, reference, points, kind=None):
+    xs, ys, weights = points
+    hist = _histogram(settings, image, camera, xs, ys, weights, kind)
     return appearance.bhattacharyya(hist, reference)
 
 
 def limb_points(settings: Settings, camera: Camera, start, end, density: int = 1):
-    """Sample points (pixels) of the limb rectangle between two 3D joints, and visibility."""
+    """Sample points (xs, ys, weights) of the limb rectangle between two 3D joints, and
+    whether both joints are visible."""
     a, va = project(camera, start)
     b, vb = project(camera, end)
-    pts, w = appearance.rectangle_points(
+    pts = appearance.rectangle_points(
         a,
         b,
         height=settings.arm_height,
         n_along=settings.samples_along * density,
         n_across=settings.samples_across * density,
     )
-    return pts, w, va & vb
+    return pts, va & vb
 
 
 def patch_points(settings: Settings, camera: Camera, point, density: int = 1):
-    """Sample points of the square around a joint's projection, and visibility."""
+    """Sample points (xs, ys, weights) of the square around a joint's projection, and
+    visibility."""
     c, visible = project(camera, point)
-    pts, w = appearance.square_points(
-        c, side=settings.patch_size, n=settings.patch_samples * density
-    )
-    return pts, w, visible
+    pts = appearance.square_points(c, side=settings.patch_size, n=settings.patch_samples * density)
+    return pts, visible
 
 
 def limb_similarity(
@@ -104,8 +106,8 @@ def limb_similarity(
     kind: str | None = None,
 ) -> Float[Array, ""]:
     """Bhattacharyya similarity of one limb rectangle in one view (0 if not visible)."""
-    pts, w, visible = limb_points(settings, camera, start, end)
-    sim = _region_similarity(settings, image, camera, reference, pts, w, kind)
+    pts, visible = limb_points(settings, camera, start, end)
+    sim = _region_similarity(settings, image, camera, reference, pts, kind)
     return jnp.where(visible, sim, 0.0)
 
 
@@ -118,8 +120,8 @@ def patch_similarity(
     kind: str | None = None,
 ) -> Float[Array, ""]:
     """Similarity of the square patch around one joint's projection in one view."""
-    pts, w, visible = patch_points(settings, camera, point)
-    sim = _region_similarity(settings, image, camera, reference, pts, w, kind)
+    pts, visible = patch_points(settings, camera, point)
+    sim = _region_similarity(settings, image, camera, reference, pts, kind)
     return jnp.where(visible, sim, 0.0)
 
 
@@ -137,7 +139,7 @@ def reference_histograms(
             limb_points(settings, camera, pose[0], pose[1], REFERENCE_DENSITY),
             limb_points(settings, camera, pose[1], pose[2], REFERENCE_DENSITY),
         ]
-        return jnp.stack([_histogram(settings, image, camera, pts, w) for pts, w, _ in regions])
+        return jnp.stack([_histogram(settings, image, camera, *pts) for pts, _ in regions])
 
     return jax.vmap(one_view)(frames, cameras)
 

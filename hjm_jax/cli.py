@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", choices=("right", "left"), default="right")
     p.add_argument("--list", action="store_true", help="list the built-in motions")
 
+    p = sub.add_parser("batch", help="track every sequence folder under ROOT")
+    p.add_argument("root_dir", metavar="ROOT")
+    p.add_argument("--out", required=True)
+    _add_tracking_options(p)
+    p.add_argument("--batch-size", type=_whole("--batch-size"), default=8)
+
     p = sub.add_parser("demo", help="render, track and evaluate the embedded default")
     p.add_argument("--out", default="hjm-demo")
     return parser
@@ -254,6 +260,22 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_batch(args) -> int:
+    from .batch import run_batch
+
+    return run_batch(
+        Path(args.root_dir),
+        Path(args.out),
+        particles=args.particles,
+        method=args.method,
+        root=args.root,
+        arm=args.arm,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        progress=sys.stderr.isatty(),
+    )
+
+
 def cmd_demo(args) -> int:
     from .demo import run
 
@@ -261,7 +283,13 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"track": cmd_track, "eval": cmd_eval, "synth": cmd_synth, "demo": cmd_demo}
+COMMANDS = {
+    "track": cmd_track,
+    "eval": cmd_eval,
+    "synth": cmd_synth,
+    "batch": cmd_batch,
+    "demo": cmd_demo,
+}
 
 
 def main(argv: Seq[str] | None = None) -> int:
@@ -271,7 +299,9 @@ def main(argv: Seq[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if args.command is None:
-            raise InputError("a command is needed: track, eval, synth, demo (see hjm --help)")
+            raise InputError(
+                "a command is needed: track, eval, synth, batch, demo (see hjm --help)"
+            )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # library warnings never reach the user's terminal
             return COMMANDS[args.command](args)

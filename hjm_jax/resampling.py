@@ -17,8 +17,12 @@ def _sorted_uniforms_to_indices(
     weights: Float[Array, " particles"], u: Float[Array, " samples"]
 ) -> Int[Array, " samples"]:
     cdf = jnp.cumsum(weights)
-    # Guard against the last cumulative sum falling short of 1 in float32.
-    idx = jnp.searchsorted(cdf, u * cdf[-1], side="right")
+    # Guard against the last cumulative sum falling short of 1 in float32. For the HJM
+    # filter's few hundred particles, comparing every position with every cumulative weight
+    # is one fused vector op; the default binary search is a sequential loop that cost
+    # ~0.1 ms per call on a CPU. Large sets (the naive filter's N^K) sort instead.
+    method = "compare_all" if weights.shape[0] * u.shape[0] <= 1 << 20 else "sort"
+    idx = jnp.searchsorted(cdf, u * cdf[-1], side="right", method=method)
     return jnp.clip(idx, 0, weights.shape[0] - 1).astype(jnp.int32)
 
 

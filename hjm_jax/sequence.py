@@ -276,39 +276,22 @@ class Sequence:
         for frame in self._iter(rgba=True):
             yield frame.view("<u4")[..., 0]
 
+    def reader(self) -> FrameReader:
+        """Reads packed frames, in order, straight into caller-owned buffers."""
+        return FrameReader(self)
+
     def packed_chunks(self, size: int) -> Iterator[tuple[int, np.ndarray]]:
-        """(n, chunk) pairs: frame 0 alone (n = 1), then `size` frames at a time, the last
-        chunk zero-padded; chunk is (size, V, H, W) uint32, 64-byte aligned so that
-        `jax.device_put` on a CPU uses it in place instead of copying it. Each frame is
-        converted straight into the chunk (one pass over its pixels)."""
-        height, width = self.padded_shape
-        codes = [v.conversion(rgba=True) for v in self.views]
-        padded = any(v.shape != (height, width) for v in self.views)
-        frames = zip(*(v.iter_raw() for v in self.views), strict=True)
-        for n in (1, size):
-            while True:
-                chunk = aligned_empty((n, self.num_views, height, width), np.uint32)
-                if padded:
-                    chunk.fill(0)
-                count = 0
-                for views in frames:
-                    for v, (f, code) in enumerate(zip(views, codes, strict=True)):
-                        h, w = f.shape[:2]
-                        dst = chunk[count, v].view(np.uint8).reshape(height, width, 4)
-                        if (h, w) == (height, width):
-                            cv2.cvtColor(f, code, dst=dst)
-                        else:
-                            dst[:h, :w] = cv2.cvtColor(f, code)
-                    count += 1
-                    if count == n:
-                        break
-                if count == 0:
-                    return
-                if count < n:
-                    chunk[count:] = 0
-                yield count, chunk
-                if count < n or n == 1:
-                    break
+        """(n, chunk) pairs: frame 0 alone, then `size` frames at a time, the last chunk
+        zero-padded; each chunk (size, V, H, W) uint32 is a fresh 64-byte aligned buffer."""
+        reader = self.reader()
+        first = aligned_empty((1, self.num_views, *self.padded_shape), np.uint32)
+        yield reader.read(first), first
+        while True:
+            chunk = aligned_empty((size, self.num_views, *self.padded_shape), np.uint32)
+            n = reader.read(chunk)
+            if n == 0:
+                return
+            yield n, chunk
 
     def _iter(self, rgba: bool) -> Iterator[np.ndarray]:
         height, width = self.padded_shape
@@ -318,6 +301,41 @@ class Sequence:
             for i, f in enumerate(frames):
                 out[i, : f.shape[0], : f.shape[1]] = f
             yield out
+
+
+class FrameReader:
+    """Packed frames of a sequence, read in order into buffers the caller owns.
+
+    `read(out)` fills `out` ((n, V, H, W) uint32) with the next n frames, each converted
+    from its source straight into place (one pass over its pixels), zero-pads what is left
+    and returns how many frames it read. Aligned buffers let `jax.device_put` on a CPU use
+    them in place instead of copying.
+    """
+
+    def __init__(self, seq: Sequence):
+        self.height, self.width = seq.padded_shape
+        self.codes = [v.conversion(rgba=True) for v in seq.views]
+        self.padded = any(v.shape != seq.padded_shape for v in seq.views)
+        self.frames = zip(*(v.iter_raw() for v in seq.views), strict=True)
+
+    def read(self, out: np.ndarray) -> int:
+        if self.padded:
+            out.fill(0)
+        count = 0
+        for views in self.frames:
+            for v, (f, code) in enumerate(zip(views, self.codes, strict=True)):
+                h, w = f.shape[:2]
+                dst = out[count, v].view(np.uint8).reshape(self.height, self.width, 4)
+                if (h, w) == (self.height, self.width) and dst.flags.c_contiguous:
+                    cv2.cvtColor(f, code, dst=dst)
+                else:
+                    dst[:h, :w] = cv2.cvtColor(f, code)
+            count += 1
+            if count == out.shape[0]:
+                break
+        if count < out.shape[0]:
+            out[count:] = 0
+        return count
 
 
 def aligned_empty(shape: tuple[int, ...], dtype, alignment: int = 64) -> np.ndarray:

@@ -17,6 +17,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from . import camera as camera_lib
 from .arm import (
@@ -33,7 +34,7 @@ from .hjm_filter import make_hjm_filter
 from .io import write_joint_csv, write_json
 from .joints import joint_names
 from .naive_filter import make_naive_filter
-from .sequence import Sequence
+from .sequence import Sequence, aligned_empty
 from .settings import Settings
 
 METHODS = ("hjm", "naive")
@@ -145,8 +146,7 @@ def _make_filter(scene: Scene, settings: Settings, method: str, root: str, num_p
 _STATIC = ("settings", "method", "root", "num_particles")
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _start(frame0, cameras, pose, *, settings, method, root, num_particles):
+def _start_one(frame0, cameras, pose, *, settings, method, root, num_particles):
     """Scene (references from frame 0 and the given pose) and the filter's initial state."""
     pose = pose.astype(jnp.float32)
     scene = Scene(
@@ -161,13 +161,38 @@ def _start(frame0, cameras, pose, *, settings, method, root, num_particles):
     return scene, filt.init(jax.random.PRNGKey(0), pose[first:])
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC, donate_argnames=("state",))
-def _run_chunk(
+def _chunk_one(
     key, state, frames, frame_indices, valid, scene, *, settings, method, root, num_particles
 ):
-    """Filter one chunk of frames (C, V, H, W, 3) in one scan."""
+    """Filter one chunk of packed frames (C, V, H, W) in one scan."""
     filt = _make_filter(scene, settings, method, root, num_particles)
     return scan_frames(filt.step, key, state, frames, frame_indices, valid)
+
+
+_start = jax.jit(_start_one, static_argnames=_STATIC)
+_run_chunk = jax.jit(_chunk_one, static_argnames=_STATIC, donate_argnames=("state",))
+
+
+# Over a batch of sequences, each device maps the single-sequence program over its own
+# shard of the batch axis (`lax.map`), rather than `vmap`ping it: a vmapped program
+# reduces over particles in another order, and a particle filter amplifies last-bit
+# differences into different random paths (measured: tracks 10-60 mm apart at batch 8).
+# Mapped, each sequence's track is bit-identical to tracking it alone.
+@functools.partial(jax.jit, static_argnames=_STATIC, donate_argnames=("state",))
+def _run_chunk_batch(key, state, frames, frame_indices, valid, scene, **static):
+    """`_chunk_one` over a leading batch axis of sequences."""
+    return lax.map(
+        lambda a: _chunk_one(*a, **static), (key, state, frames, frame_indices, valid, scene)
+    )
+
+
+def _check_common(particles, method, root, seed, settings, chunk_size, views):
+    settings = (settings or Settings()).validate()
+    particles = check_options(particles, method, root, seed)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise InputError(f"chunk_size: must be a positive whole number, got {chunk_size!r}")
+    check_memory(particles, method, root, settings, views)
+    return settings, particles
 
 
 def track(
@@ -196,68 +221,198 @@ def track(
     Returns:
         A Track with `joints` (T, 3, 3) mm and per-frame `info`.
     """
-    settings = (settings or Settings()).validate()
-    particles = check_options(particles, method, root, seed)
-    if not isinstance(chunk_size, int) or chunk_size < 1:
-        raise InputError(f"chunk_size: must be a positive whole number, got {chunk_size!r}")
-    check_memory(particles, method, root, settings, seq.num_views)
-    static = dict(settings=settings, method=method, root=root, num_particles=particles)
-    cameras = camera_lib.stack(seq.cameras)
-    key = jax.random.PRNGKey(seed)
-    first = 0 if root == "tracked" else 1
-    estimates, infos = [], []
-    timing = {"decode_s": 0.0, "filter_s": 0.0, "compile_s": 0.0}
-    done = 0
-    t_decode = time.perf_counter()
-    chunks = seq.packed_chunks(chunk_size)
-    _, frame0 = next(chunks)
-    timing["decode_s"] += time.perf_counter() - t_decode
-    t0 = time.perf_counter()
-    # device_put of an aligned host array is zero-copy on a CPU; each chunk is a fresh
-    # buffer, so nothing overwrites frames a dispatched computation may still read.
-    scene, state = _start(
-        jax.device_put(frame0)[0], cameras, jnp.asarray(seq.init, jnp.float32), **static
+    settings, particles = _check_common(
+        particles, method, root, seed, settings, chunk_size, seq.num_views
     )
+    static = dict(settings=settings, method=method, root=root, num_particles=particles)
+    return _drive([seq], seed, static, chunk_size, progress, batched=False)[0]
+
+
+def track_batch(
+    seqs: list[Sequence],
+    particles: int = 200,
+    method: str = "hjm",
+    root: str = "tracked",
+    seed: int = 0,
+    *,
+    settings: Settings | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+    batch_size: int = 8,
+    progress: Callable[[int], None] | None = None,
+) -> list[Track]:
+    """Track many sequences together: `vmap` over a batch axis, sharded over all devices.
+
+    Sequences of different lengths are padded (and masked) to a common length; different
+    cameras and poses ride along as batched arrays. Sequences with the same number of views
+    and padded frame size go together, `batch_size` at a time (the last batch padded with
+    empty entries, so every batch compiles to the same program). Every sequence uses
+    `seed`, so each track matches `track` on that sequence alone (see README for how close).
+    """
+    seqs = list(seqs)
+    if not seqs:
+        return []
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise InputError(f"--batch-size: must be a positive whole number, got {batch_size!r}")
+    views = max(s.num_views for s in seqs)
+    settings, particles = _check_common(particles, method, root, seed, settings, chunk_size, views)
+    check_memory(particles * batch_size, method, root, settings, views)
+    static = dict(settings=settings, method=method, root=root, num_particles=particles)
+    devices = jax.device_count()
+    width = -(-batch_size // devices) * devices  # a multiple of the device count
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(seqs):
+        groups.setdefault((s.num_views, s.padded_shape), []).append(i)
+    out: list[Track | None] = [None] * len(seqs)
+    for members in groups.values():
+        for start in range(0, len(members), batch_size):
+            part = members[start : start + batch_size]
+            batch = [seqs[i] for i in part] + [None] * (width - len(part))
+            for i, tr in zip(
+                part, _drive(batch, seed, static, chunk_size, progress, batched=True), strict=False
+            ):
+                out[i] = tr
+    return out
+
+
+def _sharding(batched: bool):
+    """Shard the batch axis over all devices (None: one device, nothing to place)."""
+    if not batched or jax.device_count() == 1:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch"))
+
+
+def _drive(seqs, seed, static, chunk_size, progress, *, batched):
+    """Run sequences (None = empty padding entry) through the filter, chunk by chunk.
+
+    Unbatched, `seqs` holds one sequence and the single-sequence programs run; batched,
+    every array gains a leading batch axis and the vmapped programs run.
+    """
+    real = [s for s in seqs if s is not None]
+    lead = real[0]
+    num, views, (height, width) = len(seqs), lead.num_views, lead.padded_shape
+    readers = [s.reader() if s is not None else None for s in seqs]
+    first = 0 if static["root"] == "tracked" else 1
+    sharding = _sharding(batched)
+    place = (lambda x: jax.device_put(x, sharding)) if sharding is not None else jax.device_put
+    timing = {"decode_s": 0.0, "filter_s": 0.0}
+
+    def read(size):
+        """(counts per entry, buffer (num, size, V, H, W)) of the next `size` frames."""
+        t0 = time.perf_counter()
+        buf = aligned_empty((num, size, views, height, width), np.uint32)
+        counts = []
+        for b, r in enumerate(readers):
+            if r is None:
+                buf[b] = 0
+                counts.append(0)
+            else:
+                counts.append(r.read(buf[b]))
+        timing["decode_s"] += time.perf_counter() - t0
+        return np.array(counts), buf
+
+    _, frame0 = read(1)
+    for b, s in enumerate(seqs):
+        if s is None:
+            frame0[b] = frame0[0]  # padding entries run on a copy of a real one, masked out
+    cameras = [camera_lib.stack((s or lead).cameras) for s in seqs]
+    poses = np.stack([(s or lead).init for s in seqs]).astype(np.float32)
+    key = jax.random.PRNGKey(seed)
+    t0 = time.perf_counter()
+    if batched:
+        # Each sequence starts through the single-sequence program (references, initial
+        # state), so its scene is bit-identical to tracking it alone; the chunks are mapped.
+        starts = [
+            _start(jax.device_put(frame0[b, 0]), cameras[b], jnp.asarray(poses[b]), **static)
+            for b in range(num)
+        ]
+        scene, state = jax.tree.map(lambda *a: place(jnp.stack(a)), *starts)
+        keys = place(jnp.stack([key] * num))
+    else:
+        scene, state = _start(
+            jax.device_put(frame0[0, 0]), cameras[0], jnp.asarray(poses[0]), **static
+        )
+        keys = key
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
-    done = 1
     if progress:
-        progress(1)
-    # Dispatch is asynchronous: the next chunk is decoded while the current one computes,
-    # and a chunk's results are fetched only after the next has been dispatched.
+        progress(len(real))
+    lengths = np.array([s.num_frames if s is not None else 0 for s in seqs])
+    estimates, infos = [], []
+    done = 1
+    # Dispatch is asynchronous: the next chunk is decoded while this one computes, and a
+    # chunk's results are fetched only once the next one has been dispatched.
     pending = None
 
     def collect(pending):
         n, est, info = pending
         est, info = jax.device_get((est, info))
-        estimates.append(est[:n])
-        infos.append(jax.tree.map(lambda a: a[:n], info))
+        estimates.append(est)
+        infos.append(info)
         if progress:
             progress(n)
 
-    t_decode = time.perf_counter()
-    for n, frames in chunks:
-        timing["decode_s"] += time.perf_counter() - t_decode
+    while done < lengths.max():
+        counts, frames = read(chunk_size)
         t0 = time.perf_counter()
-        ts = np.arange(done, done + chunk_size, dtype=np.int32)
-        valid = np.arange(chunk_size) < n
-        state, (est, info) = _run_chunk(
-            key, state, jax.device_put(frames), ts, valid, scene, **static
-        )
+        ts = np.broadcast_to(np.arange(done, done + chunk_size, dtype=np.int32), (num, chunk_size))
+        valid = np.arange(chunk_size)[None, :] < counts[:, None]
+        if batched:
+            state, (est, info) = _run_chunk_batch(
+                keys,
+                state,
+                place(frames),
+                place(np.ascontiguousarray(ts)),
+                place(valid),
+                scene,
+                **static,
+            )
+        else:
+            state, (est, info) = _run_chunk(
+                keys, state, jax.device_put(frames[0]), ts[0], valid[0], scene, **static
+            )
+            est, info = est[None], jax.tree.map(lambda a: a[None], info)
         if pending is not None:
             collect(pending)
-        pending = (n, est, info)
+        pending = (int(counts.sum()), est, info)
         timing["filter_s"] += time.perf_counter() - t0
-        done += n
-        t_decode = time.perf_counter()
+        done += chunk_size
     if pending is not None:
         t0 = time.perf_counter()
         collect(pending)
         timing["filter_s"] += time.perf_counter() - t0
-    joints = _assemble(seq.init, estimates, first)
-    info = _assemble_info(infos, particles, method, root, settings, seq, first)
-    timing["frames"] = seq.num_frames
-    return Track(joints, info, seq.arm, method, root, particles, seed, timing)
+    tracks = []
+    for b, s in enumerate(seqs):
+        if s is None:
+            continue
+        t = s.num_frames
+        est = [e[b] for e in estimates]
+        inf = [jax.tree.map(lambda a, b=b: a[b], i) for i in infos]
+        joints = _assemble(s.init, est, first)[:t]
+        info = _assemble_info(
+            inf,
+            static["num_particles"],
+            static["method"],
+            static["root"],
+            static["settings"],
+            s,
+            first,
+        )
+        info = {k: (v[:t] if isinstance(v, np.ndarray) else v) for k, v in info.items()}
+        tracks.append(
+            Track(
+                joints,
+                info,
+                s.arm,
+                static["method"],
+                static["root"],
+                static["num_particles"],
+                seed,
+                {**timing, "frames": t, "batch": len(real)},
+            )
+        )
+    return tracks
 
 
 def _assemble(init: np.ndarray, estimates: list[np.ndarray], first: int) -> np.ndarray:

@@ -21,7 +21,8 @@ def _image(seed=0, h=48, w=64):
 
 def test_rectangle_points_geometry_against_loop():
     a, b = jnp.array([10.0, 20.0]), jnp.array([40.0, 60.0])
-    pts, w = appearance.rectangle_points(a, b, height=10.0, n_along=5, n_across=4)
+    xs, ys, w = appearance.rectangle_points(a, b, height=10.0, n_along=5, n_across=4)
+    pts = np.stack([np.asarray(xs), np.asarray(ys)], -1)
     d = np.array([30.0, 40.0])
     u = d / 50.0
     n = np.array([-u[1], u[0]])
@@ -31,7 +32,7 @@ def test_rectangle_points_geometry_against_loop():
             want.append(
                 np.array([10.0, 20.0]) + (i + 0.5) / 5 * d + 10.0 * ((j + 0.5) / 4 - 0.5) * n
             )
-    np.testing.assert_allclose(np.asarray(pts), np.array(want), atol=1e-4)
+    np.testing.assert_allclose(pts, np.array(want), atol=1e-4)
     assert np.all(np.asarray(w) > 0)
     # Kernel falls off across the limb: the centre columns weigh more than the edges.
     wr = np.asarray(w).reshape(5, 4)
@@ -54,7 +55,8 @@ def test_bilinear_sampling_against_loop_and_nearest():
     pts = rng.uniform([-2, -2], [66, 50], (300, 2))
     size = jnp.array([64.0, 48.0])
     packed = appearance.pack_rgb(jnp.asarray(img))
-    col, inside = appearance.sample_image(packed, size, jnp.asarray(pts, jnp.float32))
+    xs, ys = jnp.asarray(pts[:, 0], jnp.float32), jnp.asarray(pts[:, 1], jnp.float32)
+    col, inside = appearance.sample_image(packed, size, xs, ys)
     col, inside = np.asarray(col), np.asarray(inside)
     for (x, y), c, ok in zip(pts, col, inside, strict=True):
         assert ok == (0 <= x <= 63 and 0 <= y <= 47)
@@ -71,9 +73,23 @@ def test_bilinear_sampling_against_loop_and_nearest():
         )
         np.testing.assert_allclose(c, want, atol=2e-3)
     near, _ = appearance.sample_image(
-        packed, size, jnp.array([[3.2, 4.7]]), interpolation="nearest"
+        packed, size, jnp.array([3.2]), jnp.array([4.7]), interpolation="nearest"
     )
     np.testing.assert_array_equal(np.asarray(near)[0], img[5, 3].astype(np.float32))
+
+
+def test_integer_fast_path_equals_float_path():
+    img = appearance.pack_rgb(jnp.asarray(_image(6, 60, 80)))
+    rng = np.random.default_rng(8)
+    xs = jnp.asarray(rng.uniform(-3, 83, 200), jnp.float32)
+    ys = jnp.asarray(rng.uniform(-3, 63, 200), jnp.float32)
+    w = jnp.asarray(rng.uniform(0.1, 1, 200), jnp.float32)
+    size = jnp.array([80.0, 60.0])
+    for bins in (3, 6, 8):
+        fast = appearance.region_histogram(img, size, xs, ys, w, bins=bins, interpolation="nearest")
+        colours, inside = appearance.sample_image(img, size, xs, ys, interpolation="nearest")
+        slow = appearance.hard_histogram(colours, jnp.where(inside, w, 0.0), bins)
+        np.testing.assert_allclose(np.asarray(fast), np.asarray(slow), atol=1e-6)
 
 
 def test_hard_histogram_against_numpy():
@@ -175,8 +191,8 @@ def test_vmapped_region_histogram_matches_loop_and_does_not_recompile():
     ends = jnp.asarray(rng.uniform(10, 100, (16, 2)), jnp.float32)
 
     def one(a, b):
-        pts, w = appearance.rectangle_points(a, b, height=10.0, n_along=12, n_across=4)
-        return appearance.region_histogram(img, size, pts, w, bins=8)
+        xs, ys, w = appearance.rectangle_points(a, b, height=10.0, n_along=12, n_across=4)
+        return appearance.region_histogram(img, size, xs, ys, w, bins=8)
 
     batched = jax.jit(jax.vmap(one))
     out = np.asarray(batched(starts, ends))

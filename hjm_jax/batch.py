@@ -1,0 +1,156 @@
+"""`hjm batch`: every sequence folder under a root, tracked in batches, one CSV each and a summary.
+
+A broken sequence is reported on its own line and skipped; the others' results are kept and
+the command exits 2 at the end. Outputs are written atomically, so a rerun replaces them.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .io import atomic_output, natural_key
+from .joints import joint_names
+from .sequence import is_sequence_folder, load_sequence
+
+
+def find_sequences(root: Path) -> list[Path]:
+    """Sequence folders under `root` (root itself may be one); not searched inside one."""
+    if not root.is_dir():
+        raise InputError(f"{root}: not a folder")
+    if is_sequence_folder(root):
+        return [root]
+    found = []
+    for dirpath, dirnames, _ in os.walk(root):
+        here = Path(dirpath)
+        if here != root and is_sequence_folder(here):
+            found.append(here)
+            dirnames[:] = []  # a sequence folder is not searched inside
+            continue
+        dirnames.sort(key=natural_key)
+    return sorted(found, key=lambda p: [natural_key(part) for part in p.relative_to(root).parts])
+
+
+def output_path(root: Path, seq_dir: Path, out: Path) -> Path:
+    """DIR/<path relative to ROOT>.csv (ROOT itself: DIR/<its name>.csv)."""
+    rel = Path(seq_dir.name) if seq_dir == root else seq_dir.relative_to(root)
+    return out / rel.with_name(rel.name + ".csv")
+
+
+def run_batch(
+    folder: Path,
+    out: Path,
+    *,
+    particles: int = 200,
+    method: str = "hjm",
+    root: str = "tracked",
+    arm: str = "right",
+    seed: int = 0,
+    batch_size: int = 8,
+    progress: bool = False,
+) -> int:
+    """Track every sequence under `folder` into `out`; returns the exit status (0 or 2)."""
+    from .tracking import check_options
+
+    check_options(particles, method, root, seed)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    seq_dirs = find_sequences(folder)
+    if not seq_dirs:
+        raise InputError(f"{folder}: no sequence folders (folders holding init.json) found")
+    failed: list[tuple[str, str]] = []
+    loaded = []
+    for d in seq_dirs:
+        name = str(Path(d.name) if d == folder else d.relative_to(folder))
+        try:
+            loaded.append((name, d, load_sequence(d, arm=arm)))
+        except InputError as e:
+            failed.append((name, str(e)))
+            print(f"hjm: {e}", file=sys.stderr)
+    out.mkdir(parents=True, exist_ok=True)
+    from .evaluation import evaluate
+    from .tracking import track, track_batch
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=sum(s.num_frames for _, _, s in loaded),
+            unit="frame",
+            file=sys.stderr,
+            leave=False,
+        )
+    rows = []
+    opts = dict(particles=particles, method=method, root=root, seed=seed)
+    for start in range(0, len(loaded), batch_size):
+        part = loaded[start : start + batch_size]
+        try:
+            tracks = track_batch([s for _, _, s in part], batch_size=batch_size, **opts)
+        except InputError:
+            # Something broke while reading frames: isolate it by tracking one by one.
+            tracks = []
+            for name, _, s in part:
+                try:
+                    tracks.append(track(s, **opts))
+                except InputError as e:
+                    tracks.append(None)
+                    failed.append((name, str(e)))
+                    print(f"hjm: {e}", file=sys.stderr)
+        for (name, d, s), tr in zip(part, tracks, strict=True):
+            if bar is not None:
+                bar.update(s.num_frames)
+            if tr is None:
+                continue
+            path = output_path(folder, d, out)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tr.save(path)
+            ev = evaluate(tr, s.truth) if s.truth is not None else None
+            rows.append((name, s.num_frames, ev))
+    if bar is not None:
+        bar.close()
+    write_summary(out, rows, failed, arm)
+    ok = len(rows)
+    print(
+        f"tracked {ok} of {len(seq_dirs)} sequences into {out}"
+        + (f"; {len(failed)} failed" if failed else "")
+    )
+    return 2 if failed else 0
+
+
+def write_summary(out: Path, rows, failed, arm: str) -> None:
+    """hjm-batch-summary.csv and .md: per-sequence errors and their unweighted mean."""
+    names = joint_names(arm)
+    header = (
+        ["sequence", "frames", "status"]
+        + [f"{n}_mean_3d" for n in names]
+        + [f"{names[2]}_mean_{a}" for a in "xyz"]
+    )
+    table = []
+    errs = []
+    for name, frames, ev in rows:
+        if ev is None:
+            table.append([name, frames, "ok (no truth)"] + [""] * 6)
+            continue
+        vals = [ev[n]["mean_3d"] for n in names] + list(ev[names[2]]["mean"])
+        errs.append(vals)
+        table.append([name, frames, "ok"] + [f"{v:.3f}" for v in vals])
+    for name, why in failed:
+        table.append([name, "", f"failed: {why}"] + [""] * 6)
+    mean = np.mean(errs, 0) if errs else None
+    if mean is not None:
+        table.append([f"mean of {len(errs)}", "", ""] + [f"{v:.3f}" for v in mean])
+    with atomic_output(out / "hjm-batch-summary.csv") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        w.writerows(table)
+    with atomic_output(out / "hjm-batch-summary.md") as f:
+        f.write("| " + " | ".join(header) + " |\n")
+        f.write("|" + " --- |" * len(header) + "\n")
+        for row in table:
+            f.write("| " + " | ".join(str(c).replace("|", "/") for c in row) + " |\n")
