@@ -8,7 +8,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import math
 import os
 import re
 import tempfile
@@ -121,6 +120,14 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
     return out[:, 1:].reshape(-1, 3, 3)
 
 
+def umask_mode(directory: bool = False) -> int:
+    """The mode a plainly created file (0o666) or folder (0o777) gets, less the umask;
+    mkstemp and mkdtemp create theirs private, which renamed outputs must not stay."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     """Write to a temporary file beside `path`, renamed over it only on success."""
@@ -131,6 +138,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
             fd, mode, **({} if "b" in mode else {"newline": "", "encoding": "utf-8"})
         ) as f:
             yield f
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -148,6 +156,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -169,6 +178,3 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
         json.dump(data, f, indent=1, allow_nan=False)
         f.write("\n")
 
-
-def finite_or_none(x: float) -> float | None:
-    return None if not math.isfinite(x) else float(x)

@@ -18,7 +18,7 @@ import numpy as np
 from ._cv import cv2
 from .calibration import Camera, camera_from_dict
 from .errors import InputError
-from .io import write_joint_csv
+from .io import umask_mode, write_joint_csv
 from .joints import joint_names
 from .render import Look, complete_body, procedural_background, render_view
 
@@ -155,6 +155,7 @@ def synthesise(
     cameras = place_cameras(everything, views, rng)
     look = Look.random(rng)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, umask_mode(directory=True))
     try:
         dirs = [tmp] if views == 1 else [tmp / f"cam{v}" for v in range(views)]
         for d, cam in zip(dirs, cameras, strict=True):

@@ -85,6 +85,17 @@ def test_csv_round_trip_and_validation(tmp_path):
         read_joint_csv(bad, "left")
 
 
+def test_outputs_get_ordinary_permissions(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        write_joint_csv(tmp_path / "t.csv", np.zeros((2, 3, 3)))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "t.csv").stat().st_mode & 0o777 == 0o644
+
+
 def test_natural_order():
     names = ["10.png", "2.png", "1.png", "frame_11.png", "frame_3.png"]
     assert sorted(names, key=natural_key) == [
