@@ -223,8 +223,8 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
     def init_dynamics(estimates):
         return init_velocity(estimates, settings.ar_history)
 
-    def update_dynamics(dynamics, estimates):
-        return update_velocity(
+    def update_dynamics(dynamics, estimates, lost):
+        new = update_velocity(
             dynamics,
             estimates,
             parents,
@@ -233,17 +233,26 @@ def make_arm_model(scene: Scene, settings: Settings, *, root: str) -> ChainModel
             max_root=settings.ar_max_root,
             max_speed=settings.max_speed,
         )
+        # A lost joint holds still: no velocity is predicted for it, and its lost frames'
+        # motion (not observed) stays out of the history the velocity model is fitted on.
+        return new._replace(
+            history=jnp.where(lost[None, :, None], dynamics.history, new.history),
+            mean=jnp.where(lost[:, None], 0.0, new.mean),
+        )
 
-    def propose(key, j, x_prev, parent_prev, parent_now, dynamics):
+    def propose(key, j, x_prev, parent_prev, parent_now, dynamics, spread):
         arm_joint = j + first
         if arm_joint == 0:
-            return propagate(key, x_prev, relative_mean(dynamics, j), scene.root_scale)
+            return propagate(key, x_prev, relative_mean(dynamics, j), spread * scene.root_scale)
         if parent_now is None:  # the elbow below a fixed shoulder
-            x = propagate(key, x_prev, relative_mean(dynamics, j), step_tril)
+            x = propagate(key, x_prev, relative_mean(dynamics, j), spread * step_tril)
             centre = jnp.broadcast_to(scene.shoulder, x.shape)
         else:  # moves with its parent, plus its own relative velocity
             x = propagate(
-                key, x_prev, parent_now - parent_prev + relative_mean(dynamics, j), step_tril
+                key,
+                x_prev,
+                parent_now - parent_prev + relative_mean(dynamics, j),
+                spread * step_tril,
             )
             centre = parent_now
         radius = scene.bones[arm_joint - 1]

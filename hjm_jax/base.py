@@ -29,10 +29,12 @@ class ChainModel(NamedTuple):
     Attributes:
         parents: static parent index of each tracked joint, -1 for a chain root.
         init_dynamics: (K, D) initial estimates -> dynamics state.
-        update_dynamics: (dynamics, (K, D) estimates) -> dynamics, after each frame.
-        propose: (key, j, x_prev (P, D), parent_prev, parent_now, dynamics) -> (P, D) particles
-            of joint j; parent_prev/parent_now are (P, D) positions of each particle's parent
-            at the previous and this frame, or None for a chain root.
+        update_dynamics: (dynamics, (K, D) estimates, (K,) lost flags) -> dynamics, after
+            each frame.
+        propose: (key, j, x_prev (P, D), parent_prev, parent_now, dynamics, spread) -> (P, D)
+            particles of joint j; parent_prev/parent_now are (P, D) positions of each
+            particle's parent at the previous and this frame, or None for a chain root;
+            `spread` (>= 1) widens the proposal's noise while the joint is lost.
         log_likelihood: (j, x (P, D), parent_now, dynamics, obs) -> (P,), joint j's factor
             given its parent, eqs. (4)-(6).
         joint_log_likelihood: ((P, K, D) whole-chain particles, dynamics, obs) -> (P,).
@@ -53,12 +55,51 @@ class ChainModel(NamedTuple):
 
 
 class FilterState(NamedTuple):
-    """Carried by the scan. HJM: particles (K, N, D); naive: (N^K, K, D)."""
+    """Carried by the scan. HJM: particles (K, N, D); naive: (N^K, K, D).
+
+    `spread` (K,) multiplies each joint's proposal noise: it grows once the joint has been
+    lost for `Recovery.after` frames in a row (`lost_run`) and anneals back to 1 once found.
+    """
 
     particles: Float[Array, ...]
     log_weights: Float[Array, ...]
     estimates: Float[Array, "joints dim"]
     dynamics: Any
+    spread: Float[Array, " joints"]
+    lost_run: Int[Array, " joints"]
+
+
+class Recovery(NamedTuple):
+    """Track-loss recovery: after `after` lost frames in a row the proposal noise grows by
+    `growth` per frame, up to `max_spread` times normal; once the joint is found again it
+    shrinks by `decay` per frame back to normal."""
+
+    after: int = 3
+    growth: float = 1.5
+    max_spread: float = 6.0
+    decay: float = 0.7
+
+
+def initial_state(particles, log_weights, estimates, dynamics) -> FilterState:
+    """A FilterState with the normal proposal spread and nothing lost."""
+    k = estimates.shape[0]
+    return FilterState(
+        particles,
+        log_weights,
+        estimates,
+        dynamics,
+        spread=jnp.ones(k, estimates.dtype),
+        lost_run=jnp.zeros(k, jnp.int32),
+    )
+
+
+def update_spread(spread, lost_run, lost, recovery: Recovery):
+    """This frame's lost flags -> the next (spread, lost_run)."""
+    lost_run = jnp.where(lost, lost_run + 1, 0)
+    grown = jnp.minimum(spread * recovery.growth, recovery.max_spread)
+    shrunk = jnp.maximum(spread * recovery.decay, 1.0)
+    new = jnp.where(lost_run >= recovery.after, grown, jnp.where(lost, spread, shrunk))
+    return new.astype(spread.dtype), lost_run.astype(jnp.int32)
 
 
 class StepInfo(NamedTuple):

@@ -12,10 +12,13 @@ from .base import (
     ChainModel,
     Filter,
     FilterState,
+    Recovery,
     StepInfo,
+    initial_state,
     resample_particles,
     reweight,
     safe_log_likelihood,
+    update_spread,
     weighted_mean,
 )
 
@@ -26,6 +29,7 @@ def make_hjm_filter(
     num_particles: int,
     resampler: str = "systematic",
     resample_threshold: float = 1.0,
+    recovery: Recovery | None = None,
 ) -> Filter:
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
@@ -35,6 +39,7 @@ def make_hjm_filter(
     """
     parents = model.parents
     num_joints = len(parents)
+    recovery = recovery or Recovery()
 
     def init(key, estimates):
         del key  # every particle starts at the given pose
@@ -44,12 +49,12 @@ def make_hjm_filter(
         log_weights = jnp.full(
             (num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype
         )
-        return FilterState(particles, log_weights, estimates, model.init_dynamics(estimates))
+        return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
 
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
         particles, log_weights, estimates = [], [], []
-        ess, log_evidence, best = [], [], []
+        ess, log_evidence, best, lost = [], [], [], []
         for j, parent in enumerate(parents):
             resample_key, propose_key = jax.random.split(keys[j])
             x, base = resample_particles(
@@ -64,9 +69,15 @@ def make_hjm_filter(
                 parent_now = jnp.broadcast_to(estimates[parent], x.shape)
             else:
                 parent_prev = parent_now = None
-            x = model.propose(propose_key, j, x, parent_prev, parent_now, state.dynamics)
+            x = model.propose(
+                propose_key, j, x, parent_prev, parent_now, state.dynamics, state.spread[j]
+            )
             ll = safe_log_likelihood(model.log_likelihood(j, x, parent_now, state.dynamics, obs))
+            lost_j = jnp.max(ll) < model.lost_below[j]
             logw, log_ev, ess_j = reweight(base, ll)
+            # A lost joint keeps its prediction: the evidence is not trusted, the cloud stays
+            # centred on the proposal and widens (`spread`) until the joint is found.
+            logw = jnp.where(lost_j, base - jax.nn.logsumexp(base), logw)
             est = model.estimate(
                 j, weighted_mean(logw, x), estimates[parent] if parent >= 0 else None
             )
@@ -76,19 +87,24 @@ def make_hjm_filter(
             ess.append(ess_j)
             log_evidence.append(log_ev)
             best.append(jnp.max(ll))
+            lost.append(lost_j)
         estimates = jnp.stack(estimates)
+        best = jnp.stack(best)
+        lost = jnp.stack(lost)
+        spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=jnp.stack(particles),
             log_weights=jnp.stack(log_weights),
             estimates=estimates,
-            dynamics=model.update_dynamics(state.dynamics, estimates),
+            dynamics=model.update_dynamics(state.dynamics, estimates, lost),
+            spread=spread,
+            lost_run=lost_run,
         )
-        best = jnp.stack(best)
         info = StepInfo(
             ess=jnp.stack(ess),
             log_evidence=jnp.stack(log_evidence),
             max_log_likelihood=best,
-            lost=best < jnp.asarray(model.lost_below, best.dtype),
+            lost=lost,
         )
         return new_state, info
 

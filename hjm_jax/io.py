@@ -177,4 +177,3 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     with atomic_output(path) as f:
         json.dump(data, f, indent=1, allow_nan=False)
         f.write("\n")
-

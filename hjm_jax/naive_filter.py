@@ -14,10 +14,13 @@ from .base import (
     ChainModel,
     Filter,
     FilterState,
+    Recovery,
     StepInfo,
+    initial_state,
     resample_particles,
     reweight,
     safe_log_likelihood,
+    update_spread,
     weighted_mean,
 )
 
@@ -28,16 +31,18 @@ def make_naive_filter(
     num_particles: int,
     resampler: str = "systematic",
     resample_threshold: float = 1.0,
+    recovery: Recovery | None = None,
 ) -> Filter:
     """Build the naive filter with `num_particles` whole-chain particles (N^K for the seed)."""
     parents = model.parents
     num_joints = len(parents)
+    recovery = recovery or Recovery()
 
     def init(key, estimates):
         del key
         particles = jnp.broadcast_to(estimates[None], (num_particles, *estimates.shape))
         log_weights = jnp.full((num_particles,), -jnp.log(float(num_particles)), estimates.dtype)
-        return FilterState(particles, log_weights, estimates, model.init_dynamics(estimates))
+        return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
 
     def step(key, state, obs):
         resample_key, *propose_keys = jax.random.split(key, num_joints + 1)
@@ -54,12 +59,24 @@ def make_naive_filter(
             parent_now = joints[parent] if parent >= 0 else None
             joints.append(
                 model.propose(
-                    propose_keys[j], j, prev[:, j], parent_prev, parent_now, state.dynamics
+                    propose_keys[j],
+                    j,
+                    prev[:, j],
+                    parent_prev,
+                    parent_now,
+                    state.dynamics,
+                    state.spread[j],
                 )
             )
         x = jnp.stack(joints, axis=1)
         ll = safe_log_likelihood(model.joint_log_likelihood(x, state.dynamics, obs))
         logw, log_ev, ess = reweight(base, ll)
+        best = jnp.max(ll)
+        # One particle set: the whole arm is lost or found together; lost, it keeps its
+        # prediction (see the HJM filter).
+        lost_all = best < model.joint_lost_below
+        logw = jnp.where(lost_all, base - jax.nn.logsumexp(base), logw)
+        lost = jnp.full((num_joints,), lost_all)
         means = weighted_mean(logw, x)
         estimates = []
         for j, parent in enumerate(parents):
@@ -67,18 +84,20 @@ def make_naive_filter(
                 model.estimate(j, means[j], estimates[parent] if parent >= 0 else None)
             )
         estimates = jnp.stack(estimates)
+        spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
             log_weights=logw,
             estimates=estimates,
-            dynamics=model.update_dynamics(state.dynamics, estimates),
+            dynamics=model.update_dynamics(state.dynamics, estimates, lost),
+            spread=spread,
+            lost_run=lost_run,
         )
-        best = jnp.max(ll)
         info = StepInfo(
             ess=jnp.full((num_joints,), ess),
             log_evidence=jnp.full((num_joints,), log_ev),
             max_log_likelihood=jnp.full((num_joints,), best),
-            lost=jnp.full((num_joints,), best < model.joint_lost_below),
+            lost=lost,
         )
         return new_state, info
 

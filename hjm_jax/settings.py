@@ -56,8 +56,15 @@ class Settings(NamedTuple):
     resample_threshold: float = 1.0  # resample when ESS < threshold * N (1.0: every frame)
     # Estimates are weighted means, eq. (10); put back on the bone-length sphere when True.
     project_estimate: bool = True
-    # A frame is flagged lost when the best particle's similarity is below this.
+    # A frame is flagged lost when the best particle's similarity is below this. A lost joint
+    # keeps its prediction; after `lost_frames` lost frames in a row its proposal noise grows
+    # by `spread_growth` per frame up to `max_spread` times normal, and once found shrinks
+    # by `spread_decay` per frame back to normal.
     lost_similarity: float = 0.3
+    lost_frames: int = 3
+    spread_growth: float = 1.5
+    max_spread: float = 6.0
+    spread_decay: float = 0.7
     # The naive filter scores its N^K whole-arm particles in blocks of this many.
     block_size: int = 4096
 

@@ -28,7 +28,7 @@ from .arm import (
     root_scale_tril,
     similarity_of,
 )
-from .base import scan_frames
+from .base import Recovery, scan_frames
 from .errors import InputError
 from .hjm_filter import make_hjm_filter
 from .io import write_joint_csv, write_json
@@ -135,11 +135,18 @@ def _make_filter(scene: Scene, settings: Settings, method: str, root: str, num_p
     model = make_arm_model(scene, settings, root=root)
     make = make_hjm_filter if method == "hjm" else make_naive_filter
     n = num_particles if method == "hjm" else num_particles ** len(model.parents)
+    recovery = Recovery(
+        after=settings.lost_frames,
+        growth=settings.spread_growth,
+        max_spread=settings.max_spread,
+        decay=settings.spread_decay,
+    )
     return make(
         model,
         num_particles=n,
         resampler=settings.resampler,
         resample_threshold=settings.resample_threshold,
+        recovery=recovery,
     )
 
 

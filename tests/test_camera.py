@@ -6,6 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import SPEC_CAMERA, count_compiles, random_camera
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hjm_jax.calibration import camera_from_dict, project_points
 from hjm_jax.camera import project, to_device
@@ -62,6 +64,24 @@ def test_skew_independent_formula(skew):
     yd = (base[:, 1] - K[1, 2]) / K[1, 1]
     want = base + np.stack([skew * yd, np.zeros_like(yd)], -1)
     np.testing.assert_allclose(px, want, atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(-5.0, 5.0),
+    st.lists(st.floats(-200, 200), min_size=3, max_size=3),
+)
+def test_projection_property_against_independent_formula(seed, skew, offset):
+    rng = np.random.default_rng(seed)
+    cam = random_camera(rng, skew=skew)
+    pts = np.array([[0.0, 0.0, 1300.0]]) + np.array(offset)
+    px, ok = project_points(cam, pts)
+    assert np.all(np.isfinite(px)) and bool(ok[0])
+    base = _cv2_pixels(cam, pts)
+    K = np.asarray(cam.K)
+    yd = (base[:, 1] - K[1, 2]) / K[1, 1]
+    np.testing.assert_allclose(px, base + np.stack([skew * yd, 0 * yd], -1), atol=1e-6)
 
 
 def test_spec_example_pixel():

@@ -18,7 +18,7 @@ def toy_model() -> ChainModel:
     """Two joints of a chain with independent linear-Gaussian dynamics and observations:
     the hierarchical factorisation is then exact, so both filters must match a Kalman filter."""
 
-    def propose(key, j, x_prev, parent_prev, parent_now, dynamics):
+    def propose(key, j, x_prev, parent_prev, parent_now, dynamics, spread):
         return A * x_prev + jnp.sqrt(Q) * jax.random.normal(key, x_prev.shape, x_prev.dtype)
 
     def log_likelihood(j, x, parent_now, dynamics, obs):
@@ -30,7 +30,7 @@ def toy_model() -> ChainModel:
     return ChainModel(
         parents=(-1, 0),
         init_dynamics=lambda est: jnp.zeros((), est.dtype),
-        update_dynamics=lambda dyn, est: dyn,
+        update_dynamics=lambda dyn, est, lost: dyn,
         propose=propose,
         log_likelihood=log_likelihood,
         joint_log_likelihood=joint_log_likelihood,

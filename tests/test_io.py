@@ -192,6 +192,33 @@ def test_bad_sequence_folders(tmp_path, short):
         hjm.load_sequence(w)
 
 
+def test_empty_and_truncated_videos(tmp_path, short):
+    frames, cam, truth = short
+    v = make_folder(tmp_path / "e", frames, cam, truth, kind="video")
+    data = (v / "video.mp4").read_bytes()
+    (v / "video.mp4").write_bytes(b"")
+    with pytest.raises(hjm.InputError, match="video.mp4: cannot open video"):
+        hjm.load_sequence(v)
+    (v / "video.mp4").write_bytes(data[: len(data) // 2])
+    with pytest.raises(hjm.InputError, match="video.mp4"):
+        hjm.load_sequence(v)
+    (v / "video.mp4").unlink()
+    with pytest.raises(hjm.InputError, match="no video.mp4 or frames"):
+        hjm.load_sequence(v)
+
+
+def test_truth_with_a_non_finite_value(tmp_path, short):
+    frames, cam, truth = short
+    f = make_folder(tmp_path / "n", frames, cam, truth)
+    lines = (f / "truth.csv").read_text().splitlines()
+    parts = lines[3].split(",")
+    parts[4] = "nan"
+    lines[3] = ",".join(parts)
+    (f / "truth.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(hjm.InputError, match="truth.csv: line 4 holds a non-finite value"):
+        hjm.load_sequence(f)
+
+
 @pytest.mark.parametrize(
     "init,message",
     [
