@@ -129,26 +129,8 @@ def umask_mode(directory: bool = False) -> int:
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
-    """Write to a temporary file beside `path`, renamed over it only on success."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(
-            fd, mode, **({} if "b" in mode else {"newline": "", "encoding": "utf-8"})
-        ) as f:
-            yield f
-        os.chmod(tmp, umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-@contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
-    """A temporary path beside `path` (for writers that take a file name), renamed on success."""
+    """A temporary path beside `path`, renamed over it only on success (removed otherwise)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.stem}.", suffix=suffix or path.suffix, dir=path.parent
@@ -162,6 +144,14 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """An open file beside `path`, renamed over it only on success."""
+    text = {} if "b" in mode else {"newline": "", "encoding": "utf-8"}
+    with atomic_path(path, ".tmp") as tmp, open(tmp, mode, **text) as f:
+        yield f
 
 
 def write_joint_csv(path: str | os.PathLike, joints: np.ndarray, arm: str = "right") -> None:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 JOINTS = ("shoulder", "elbow", "wrist")
-# Parent of each arm joint (the shoulder is the root).
-PARENTS = (-1, 0, 1)
 
 
 def joint_names(arm: str = "right") -> tuple[str, str, str]:

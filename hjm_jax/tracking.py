@@ -247,7 +247,7 @@ def track_batch(
     batch_size: int = 8,
     progress: Callable[[int], None] | None = None,
 ) -> list[Track]:
-    """Track many sequences together: `vmap` over a batch axis, sharded over all devices.
+    """Track many sequences together, the batch axis sharded over all devices.
 
     Sequences of different lengths are padded (and masked) to a common length; different
     cameras and poses ride along as batched arrays. Sequences with the same number of views

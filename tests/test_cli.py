@@ -180,3 +180,19 @@ def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
         "assert 'jax' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+
+
+def test_ctrl_c_leaves_nothing_and_says_how_far(seq_dir, tmp_path, capsys, monkeypatch):
+    import hjm_jax.tracking
+
+    def interrupted(seq, progress=None, **kwargs):
+        progress(1)
+        progress(6)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(hjm_jax.tracking, "track", interrupted)
+    out = tmp_path / "t.csv"
+    assert main(["track", str(seq_dir), "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted at frame 7 of 16" in err
+    assert not out.exists() and not list(tmp_path.iterdir())
