@@ -177,7 +177,7 @@ def main(argv=None) -> dict:
             "reach",
         )
         scaling_hjm, scaling_naive = [25, 50, 100, 200, 400, 800], [25, 50, 100, 150, 200]
-        long_lengths = [1000, 5000]
+        long_lengths = [1000, 5000, 20000]
     results: dict = {"machine": machine(), "motion": motion, "frames": frames}
     with tempfile.TemporaryDirectory() as tmp:
         seq = make_sequence(Path(tmp) / "seq", motion, frames, seed=0)
