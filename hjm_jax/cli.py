@@ -292,9 +292,28 @@ COMMANDS = {
 }
 
 
+def _use_compilation_cache() -> None:
+    """Keep compiled programs between runs (JAX's persistent cache) in the user's cache
+    folder, unless JAX_COMPILATION_CACHE_DIR says otherwise: the first `hjm track` compiles
+    for several seconds, later ones with the same shapes load it instead. Must run before
+    JAX is imported; an unwritable cache folder just means no cache."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    folder = base / "hjm_jax" / "jax"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    if os.access(folder, os.W_OK):
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
+
+
 def main(argv: Seq[str] | None = None) -> int:
     """Run `hjm`; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    if "jax" not in sys.modules:
+        _use_compilation_cache()
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
