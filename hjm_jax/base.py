@@ -166,6 +166,17 @@ def reweight(
     return log_weights, log_norm + top, effective_sample_size(log_weights)
 
 
+def trusted_weights(
+    lost: Bool[Array, ""],
+    base_log_weights: Float[Array, " particles"],
+    log_weights: Float[Array, " particles"],
+) -> Float[Array, " particles"]:
+    """A lost joint keeps its prediction: its evidence is not trusted, so the weights stay
+    those before the likelihood (normalised) and the cloud stays centred on the proposal,
+    widening (`spread`) until the joint is found."""
+    return jnp.where(lost, base_log_weights - jax.nn.logsumexp(base_log_weights), log_weights)
+
+
 def weighted_mean(
     log_weights: Float[Array, " particles"], particles: Float[Array, "particles ..."]
 ) -> Float[Array, ...]:

@@ -18,6 +18,7 @@ from .base import (
     resample_particles,
     reweight,
     safe_log_likelihood,
+    trusted_weights,
     update_spread,
     weighted_mean,
 )
@@ -73,11 +74,10 @@ def make_hjm_filter(
                 propose_key, j, x, parent_prev, parent_now, state.dynamics, state.spread[j]
             )
             ll = safe_log_likelihood(model.log_likelihood(j, x, parent_now, state.dynamics, obs))
-            lost_j = jnp.max(ll) < model.lost_below[j]
+            best_j = jnp.max(ll)
+            lost_j = best_j < model.lost_below[j]
             logw, log_ev, ess_j = reweight(base, ll)
-            # A lost joint keeps its prediction: the evidence is not trusted, the cloud stays
-            # centred on the proposal and widens (`spread`) until the joint is found.
-            logw = jnp.where(lost_j, base - jax.nn.logsumexp(base), logw)
+            logw = trusted_weights(lost_j, base, logw)
             est = model.estimate(
                 j, weighted_mean(logw, x), estimates[parent] if parent >= 0 else None
             )
@@ -86,7 +86,7 @@ def make_hjm_filter(
             estimates.append(est)
             ess.append(ess_j)
             log_evidence.append(log_ev)
-            best.append(jnp.max(ll))
+            best.append(best_j)
             lost.append(lost_j)
         estimates = jnp.stack(estimates)
         best = jnp.stack(best)

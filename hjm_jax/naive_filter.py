@@ -20,6 +20,7 @@ from .base import (
     resample_particles,
     reweight,
     safe_log_likelihood,
+    trusted_weights,
     update_spread,
     weighted_mean,
 )
@@ -72,10 +73,9 @@ def make_naive_filter(
         ll = safe_log_likelihood(model.joint_log_likelihood(x, state.dynamics, obs))
         logw, log_ev, ess = reweight(base, ll)
         best = jnp.max(ll)
-        # One particle set: the whole arm is lost or found together; lost, it keeps its
-        # prediction (see the HJM filter).
+        # One particle set: the whole arm is lost or found together.
         lost_all = best < model.joint_lost_below
-        logw = jnp.where(lost_all, base - jax.nn.logsumexp(base), logw)
+        logw = trusted_weights(lost_all, base, logw)
         lost = jnp.full((num_joints,), lost_all)
         means = weighted_mean(logw, x)
         estimates = []

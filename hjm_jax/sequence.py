@@ -268,13 +268,12 @@ class Sequence:
 
     def iter_frames(self) -> Iterator[np.ndarray]:
         """(V, H, W, 3) uint8 RGB per frame, views zero-padded to `padded_shape`."""
-        yield from self._iter(rgba=False)
-
-    def iter_packed(self) -> Iterator[np.ndarray]:
-        """(V, H, W) uint32 per frame, each pixel's RGBA bytes in one word (R lowest), the
-        tracker's device format; views zero-padded to `padded_shape`."""
-        for frame in self._iter(rgba=True):
-            yield frame.view("<u4")[..., 0]
+        height, width = self.padded_shape
+        for frames in zip(*(v.iter_frames() for v in self.views), strict=True):
+            out = np.zeros((len(frames), height, width, 3), np.uint8)
+            for i, f in enumerate(frames):
+                out[i, : f.shape[0], : f.shape[1]] = f
+            yield out
 
     def reader(self) -> FrameReader:
         """Reads packed frames, in order, straight into caller-owned buffers."""
@@ -292,15 +291,6 @@ class Sequence:
             if n == 0:
                 return
             yield n, chunk
-
-    def _iter(self, rgba: bool) -> Iterator[np.ndarray]:
-        height, width = self.padded_shape
-        iters = [v.iter_frames(rgba) for v in self.views]
-        for frames in zip(*iters, strict=True):
-            out = np.zeros((len(frames), height, width, 4 if rgba else 3), np.uint8)
-            for i, f in enumerate(frames):
-                out[i, : f.shape[0], : f.shape[1]] = f
-            yield out
 
 
 class FrameReader:
