@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
+from . import _cv
 from . import camera as camera_lib
 from .arm import (
     Scene,
@@ -180,16 +182,28 @@ _start = jax.jit(_start_one, static_argnames=_STATIC)
 _run_chunk = jax.jit(_chunk_one, static_argnames=_STATIC, donate_argnames=("state",))
 
 
-# Over a batch of sequences, each device maps the single-sequence program over its own
-# shard of the batch axis (`lax.map`), rather than `vmap`ping it: a vmapped program
+def _mesh():
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(jax.local_devices()), ("batch",))
+
+
+# Over several devices, each device runs the single-sequence program on its own sequence
+# (`shard_map`), rather than one `vmap`ped program over the batch: a vmapped program
 # reduces over particles in another order, and a particle filter amplifies last-bit
 # differences into different random paths (measured: tracks 10-60 mm apart at batch 8).
-# Mapped, each sequence's track is bit-identical to tracking it alone.
 @functools.partial(jax.jit, static_argnames=_STATIC, donate_argnames=("state",))
 def _run_chunk_batch(key, state, frames, frame_indices, valid, scene, **static):
-    """`_chunk_one` over a leading batch axis of sequences."""
-    return lax.map(
-        lambda a: _chunk_one(*a, **static), (key, state, frames, frame_indices, valid, scene)
+    """`_chunk_one` over a leading batch axis of sequences, one per local device."""
+    from jax.sharding import PartitionSpec
+
+    def per_device(*args):
+        one = jax.tree.map(lambda a: a[0], args)
+        return jax.tree.map(lambda a: a[None], _chunk_one(*one, **static))
+
+    spec = PartitionSpec("batch")
+    return jax.shard_map(per_device, mesh=_mesh(), in_specs=spec, out_specs=spec)(
+        key, state, frames, frame_indices, valid, scene
     )
 
 
@@ -247,13 +261,21 @@ def track_batch(
     batch_size: int = 8,
     progress: Callable[[int], None] | None = None,
 ) -> list[Track]:
-    """Track many sequences together, the batch axis sharded over all devices.
+    """Track many sequences together: `batch_size` at once, over all local devices.
 
-    Sequences of different lengths are padded (and masked) to a common length; different
-    cameras and poses ride along as batched arrays. Sequences with the same number of views
-    and padded frame size go together, `batch_size` at a time (the last batch padded with
-    empty entries, so every batch compiles to the same program). Every sequence uses
-    `seed`, so each track matches `track` on that sequence alone (see README for how close).
+    Sequences with the same number of views and padded frame size are grouped; a group is
+    cut into programs of one sequence per local device (padded with masked empty entries,
+    lengths padded and masked, cameras and poses batched as arrays, the batch axis sharded
+    over a device Mesh), and `batch_size` / devices such programs (at most two per CPU core)
+    run at once, each driven from its own host thread. Every sequence uses `seed`; each
+    track is bit-identical to `track` on that sequence alone (each device runs the
+    single-sequence program).
+
+    Why several programs at once rather than one wide one: on a CPU, XLA spreads one
+    program over its thread pool but gains nothing from the second core at these sizes
+    (one sequence runs as fast pinned to one core), and a wider program (a map over a
+    batch axis) only adds copies; two or more programs at once use every core (measured:
+    README, benchmarks/batch.py). On accelerators, the threads overlap decoding.
     """
     seqs = list(seqs)
     if not seqs:
@@ -264,37 +286,78 @@ def track_batch(
     settings, particles = _check_common(particles, method, root, seed, settings, chunk_size, views)
     check_memory(particles * batch_size, method, root, settings, views)
     static = dict(settings=settings, method=method, root=root, num_particles=particles)
-    devices = jax.device_count()
-    width = -(-batch_size // devices) * devices  # a multiple of the device count
+    width = jax.local_device_count()  # sequences per program: one per device
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(seqs):
         groups.setdefault((s.num_views, s.padded_shape), []).append(i)
+    jobs = [m[i : i + width] for m in groups.values() for i in range(0, len(m), width)]
+    lock, stop = threading.Lock(), threading.Event()
+
+    def report(n: int) -> None:
+        with lock:
+            progress(n)
+
+    def run(part: list[int]) -> list[Track]:
+        batch = [seqs[i] for i in part] + [None] * (width - len(part))
+        try:
+            if stop.is_set():
+                raise _Stopped
+            return _drive(
+                batch, seed, static, chunk_size, progress and report, batched=width > 1, stop=stop
+            )
+        except BaseException:
+            stop.set()  # the other streams stop at their next chunk
+            raise
+
     out: list[Track | None] = [None] * len(seqs)
-    for members in groups.values():
-        for start in range(0, len(members), batch_size):
-            part = members[start : start + batch_size]
-            batch = [seqs[i] for i in part] + [None] * (width - len(part))
-            for i, tr in zip(
-                part, _drive(batch, seed, static, chunk_size, progress, batched=True), strict=False
-            ):
-                out[i] = tr
+    # More than two host threads a core only contend (measured: batch 8 on 2 cores, 1.44x
+    # one by one with 8 threads, 1.49-1.53x with 2-4).
+    streams = min(-(-batch_size // width), 2 * usable_cores(), len(jobs))
+    with ThreadPoolExecutor(streams, thread_name_prefix="hjm-stream") as pool:
+        futures = [pool.submit(run, part) for part in jobs]
+        try:
+            for part, fut in zip(jobs, futures, strict=True):
+                for i, tr in zip(part, fut.result(), strict=True):
+                    out[i] = tr
+        except _Stopped:
+            wait(futures)  # raise the error that stopped the others
+            errors = [e for e in map(_error, futures) if e and not isinstance(e, _Stopped)]
+            raise errors[0] from None
+        except BaseException:  # Ctrl-C included: stop the streams before leaving
+            stop.set()
+            raise
     return out
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _error(future) -> BaseException | None:
+    return None if future.cancelled() else future.exception()
+
+
+class _Stopped(Exception):
+    """A stream stopped early because another one failed or was interrupted."""
+
+
 def _sharding(batched: bool):
-    """Shard the batch axis over all devices (None: one device, nothing to place)."""
-    if not batched or jax.device_count() == 1:
+    """The batch axis over all local devices (None: unbatched, nothing to place)."""
+    if not batched:
         return None
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding, PartitionSpec
 
-    return NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch"))
+    return NamedSharding(_mesh(), PartitionSpec("batch"))
 
 
-def _drive(seqs, seed, static, chunk_size, progress, *, batched):
+def _drive(seqs, seed, static, chunk_size, progress, *, batched, stop=None):
     """Run sequences (None = empty padding entry) through the filter, chunk by chunk.
 
     Unbatched, `seqs` holds one sequence and the single-sequence programs run; batched,
-    every array gains a leading batch axis and the vmapped programs run.
+    every array gains a leading batch axis, sharded one sequence per local device.
     """
     real = [s for s in seqs if s is not None]
     lead = real[0]
@@ -305,17 +368,28 @@ def _drive(seqs, seed, static, chunk_size, progress, *, batched):
     place = (lambda x: jax.device_put(x, sharding)) if sharding is not None else jax.device_put
     timing = {"decode_s": 0.0, "filter_s": 0.0}
 
+    # Chunk buffers are reused in turn: fresh ones cost a page fault per 4 KiB (measured
+    # 0.36 ms a 640x480 frame, more than converting it). A buffer is refilled only after
+    # the chunk that read it has been collected, two chunks later.
+    ring = [aligned_empty((num, chunk_size, views, height, width), np.uint32) for _ in range(2)]
+    turn = [0]
+
     def read(size):
         """(counts per entry, buffer (num, size, V, H, W)) of the next `size` frames."""
         t0 = time.perf_counter()
-        buf = aligned_empty((num, size, views, height, width), np.uint32)
+        if size == chunk_size:
+            buf = ring[turn[0] % 2]
+            turn[0] += 1
+        else:
+            buf = aligned_empty((num, size, views, height, width), np.uint32)
         counts = []
-        for b, r in enumerate(readers):
-            if r is None:
-                buf[b] = 0
-                counts.append(0)
-            else:
-                counts.append(r.read(buf[b]))
+        with _cv.single_threaded():
+            for b, r in enumerate(readers):
+                if r is None:
+                    buf[b] = 0
+                    counts.append(0)
+                else:
+                    counts.append(r.read(buf[b]))
         timing["decode_s"] += time.perf_counter() - t0
         return np.array(counts), buf
 
@@ -361,6 +435,8 @@ def _drive(seqs, seed, static, chunk_size, progress, *, batched):
             progress(n)
 
     while done < lengths.max():
+        if stop is not None and stop.is_set():
+            raise _Stopped
         counts, frames = read(chunk_size)
         t0 = time.perf_counter()
         ts = np.broadcast_to(np.arange(done, done + chunk_size, dtype=np.int32), (num, chunk_size))

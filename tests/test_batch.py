@@ -14,6 +14,7 @@ from test_io import make_folder
 import hjm_jax as hjm
 from hjm_jax.cli import main
 from hjm_jax.io import read_joint_csv
+from hjm_jax.sequence import ArrayFrames
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +65,9 @@ def _run_sharded(devices: int) -> dict:
 def test_sharding_over_two_devices_changes_nothing():
     one, two = _run_sharded(1), _run_sharded(2)
     assert one["devices"] == 1 and two["devices"] == 2
+    # Each device runs the single-sequence program on its own sequence: bit-identical.
     for a, b in zip(one["joints"], two["joints"], strict=True):
-        np.testing.assert_allclose(np.array(a), np.array(b), atol=1e-3)
+        np.testing.assert_array_equal(np.array(a), np.array(b))
 
 
 def test_hjm_batch_cli(tmp_path, scene_sequence, capsys):
@@ -109,3 +111,24 @@ def test_hjm_batch_cli(tmp_path, scene_sequence, capsys):
         == 0
     )
     assert (out / "a.csv").exists()
+
+
+class _BreaksAt(ArrayFrames):
+    """Frames that fail to read after `n` of them, as a truncated file would."""
+
+    def __init__(self, frames, n):
+        super().__init__(frames)
+        self.n = n
+
+    def iter_raw(self):
+        yield from self.frames[: self.n]
+        raise hjm.InputError("broken.mp4: cannot decode frame 10")
+
+
+def test_a_stream_that_fails_stops_the_batch_with_its_own_error(seqs):
+    broken = hjm.Sequence.from_arrays(seqs[1].views[0].frames, seqs[1].cameras, seqs[1].init)
+    broken.views[0] = _BreaksAt(seqs[1].views[0].frames, 10)
+    with pytest.raises(hjm.InputError, match="broken.mp4: cannot decode frame 10"):
+        hjm.track_batch(
+            [seqs[0], broken, seqs[2]], particles=20, root="fixed", batch_size=3, chunk_size=8
+        )
