@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import distributed
+from .distributed import ProcessGroup
 from .errors import InputError
-from .io import atomic_output, natural_key
+from .io import atomic_output, check_output_folder, natural_key
 from .joints import joint_names
 from .sequence import is_sequence_folder, load_sequence
 
@@ -53,20 +55,61 @@ def run_batch(
     seed: int = 0,
     batch_size: int = 8,
     progress: bool = False,
+    group: ProcessGroup = distributed.ONE_PROCESS,
 ) -> int:
-    """Track every sequence under `folder` into `out`; returns the exit status (0 or 2)."""
-    from .tracking import check_options
+    """Track every sequence under `folder` into `out`; returns the exit status (0 or 2).
+
+    With several processes (`group`), each tracks its share and writes its own tracks;
+    process 0 writes the summary of all of them.
+    """
+    from .options import check_options
 
     check_options(particles, method, root, seed)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a folder")
+    check_output_folder(out)
     seq_dirs = find_sequences(folder)
     if not seq_dirs:
         raise InputError(f"{folder}: no sequence folders (folders holding init.json) found")
+    distributed.start(group)
+    try:
+        names = [str(Path(d.name) if d == folder else d.relative_to(folder)) for d in seq_dirs]
+        mine = group.share(list(zip(names, seq_dirs, strict=True)))
+        rows, failed = _track_share(
+            folder,
+            out,
+            mine,
+            arm,
+            batch_size,
+            progress,
+            dict(particles=particles, method=method, root=root, seed=seed),
+        )
+        every = distributed.gather(group, {"rows": rows, "failed": failed})
+    finally:
+        distributed.stop(group)
+    order = {name: i for i, name in enumerate(names)}
+    rows = sorted((r for e in every for r in e["rows"]), key=lambda r: order[r[0]])
+    failed = sorted((f for e in every for f in e["failed"]), key=lambda f: order[f[0]])
+    if group.single or _process_index() == 0:
+        write_summary(out, rows, failed, arm)
+        print(
+            f"tracked {len(rows)} of {len(seq_dirs)} sequences into {out}"
+            + (f"; {len(failed)} failed" if failed else "")
+        )
+    else:
+        print(f"process {_process_index()}: tracked its share into {out}")
+    return 2 if failed else 0
+
+
+def _process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def _track_share(folder, out, share, arm, batch_size, progress, opts):
+    """Load, track and write `share` ((name, folder) pairs): (rows, failed) to summarise."""
     failed: list[tuple[str, str]] = []
     loaded = []
-    for d in seq_dirs:
-        name = str(Path(d.name) if d == folder else d.relative_to(folder))
+    for name, d in share:
         try:
             loaded.append((name, d, load_sequence(d, arm=arm)))
         except InputError as e:
@@ -87,7 +130,6 @@ def run_batch(
             leave=False,
         )
     rows = []
-    opts = dict(particles=particles, method=method, root=root, seed=seed)
     for start in range(0, len(loaded), batch_size):
         part = loaded[start : start + batch_size]
         try:
@@ -111,16 +153,21 @@ def run_batch(
             path.parent.mkdir(parents=True, exist_ok=True)
             tr.save(path)
             ev = evaluate(tr, s.truth) if s.truth is not None else None
-            rows.append((name, s.num_frames, ev))
+            rows.append((name, s.num_frames, _plain(ev)))
     if bar is not None:
         bar.close()
-    write_summary(out, rows, failed, arm)
-    ok = len(rows)
-    print(
-        f"tracked {ok} of {len(seq_dirs)} sequences into {out}"
-        + (f"; {len(failed)} failed" if failed else "")
-    )
-    return 2 if failed else 0
+    return rows, failed
+
+
+def _plain(value):
+    """`value` with NumPy scalars and arrays as Python numbers and lists (JSON-able)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    return value
 
 
 def write_summary(out: Path, rows, failed, arm: str) -> None:

@@ -12,6 +12,7 @@ from collections.abc import Sequence as Seq
 from pathlib import Path
 
 from .errors import InputError
+from .io import writable
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -94,6 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     _add_tracking_options(p)
     p.add_argument("--batch-size", type=_whole("--batch-size"), default=8)
+    g = p.add_argument_group("several processes (jax.distributed; see README)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    g.add_argument("--num-processes", type=_whole("--num-processes"))
+    g.add_argument("--process-id", type=_whole("--process-id", 0))
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="find the processes from the cluster (SLURM, MPI)",
+    )
 
     p = sub.add_parser("demo", help="render, track and evaluate the embedded default")
     p.add_argument("--out", default="hjm-demo")
@@ -108,7 +118,7 @@ def output_file(path: str, flag: str, inputs: Seq[Path] = ()) -> Path:
         raise InputError(f"{flag} {out}: is a folder, expected a file name")
     if not parent.is_dir():
         raise InputError(f"{flag} {out}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
+    if not writable(parent):
         raise InputError(f"{flag} {out}: folder {parent} is not writable")
     resolved = out.resolve()
     for p in inputs:
@@ -155,8 +165,8 @@ class _Progress:
 
 
 def cmd_track(args) -> int:
+    from .options import check_options
     from .sequence import load_sequence
-    from .tracking import check_options
 
     seq_dir = Path(args.seq)
     inputs = sequence_inputs(seq_dir)
@@ -168,8 +178,9 @@ def cmd_track(args) -> int:
     seq = load_sequence(seq_dir, arm=args.arm)
 
     from .evaluation import evaluate, format_table
+    from .options import check_memory
     from .settings import Settings
-    from .tracking import check_memory, track
+    from .tracking import track
 
     check_memory(args.particles, args.method, args.root, Settings(), seq.num_views)
     progress = _Progress(seq.num_frames, sys.stderr.isatty())
@@ -262,7 +273,9 @@ def cmd_synth(args) -> int:
 
 def cmd_batch(args) -> int:
     from .batch import run_batch
+    from .distributed import process_group
 
+    group = process_group(args.coordinator, args.num_processes, args.process_id, args.distributed)
     return run_batch(
         Path(args.root_dir),
         Path(args.out),
@@ -273,6 +286,7 @@ def cmd_batch(args) -> int:
         seed=args.seed,
         batch_size=args.batch_size,
         progress=sys.stderr.isatty(),
+        group=group,
     )
 
 

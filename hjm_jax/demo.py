@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .io import check_output_folder
 
 DEMO_MOTION = "reach"
 DEMO_FRAMES = 200
@@ -23,16 +24,13 @@ OUTPUTS = ("sequence", "track.csv", "overlay.mp4", "error.png", "info.json")
 
 def prepare(out: Path) -> None:
     """The demo folder: created, or an earlier demo's files replaced (nothing else touched)."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a folder")
-    if not out.parent.exists():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
-    out.mkdir(exist_ok=True)
+    check_output_folder(out)
     seq = out / "sequence"
     if seq.exists() and not (seq / "init.json").exists():
         raise InputError(
             f"--out {out}: holds a 'sequence' that is not a sequence folder; refusing to replace it"
         )
+    out.mkdir(parents=True, exist_ok=True)
 
 
 def error_plot(path: Path, track, truth, baseline) -> None:

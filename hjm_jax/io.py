@@ -120,6 +120,32 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
     return out[:, 1:].reshape(-1, 3, 3)
 
 
+def check_output_folder(out: Path, flag: str = "--out") -> None:
+    """An output folder is created with any missing parents; refuse one that cannot be:
+    a file in the way, or no permission to create it in its nearest existing folder."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{flag} {out}: exists and is not a folder")
+    base = out.absolute()
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"{flag} {out}: {base} is a file, not a folder")
+    if not out.exists() and not writable(base):
+        raise InputError(f"{flag} {out}: cannot create folders in {base}")
+
+
+def writable(folder: Path) -> bool:
+    """Whether a file can be created in `folder`, by creating one and removing it: permission
+    bits say nothing to root, nor about read-only or virtual file systems."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".hjm-probe-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
+
+
 def umask_mode(directory: bool = False) -> int:
     """The mode a plainly created file (0o666) or folder (0o777) gets, less the umask;
     mkstemp and mkdtemp create theirs private, which renamed outputs must not stay."""

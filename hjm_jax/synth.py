@@ -18,7 +18,7 @@ import numpy as np
 from ._cv import cv2
 from .calibration import Camera, camera_from_dict
 from .errors import InputError
-from .io import umask_mode, write_joint_csv
+from .io import check_output_folder, umask_mode, write_joint_csv
 from .joints import joint_names
 from .render import Look, complete_body, procedural_background, render_view
 
@@ -113,12 +113,9 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
 
 def prepare_output_folder(out: Path, flag: str = "--out") -> None:
     """Refuse to replace a folder that is not ours to replace."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{flag} {out}: exists and is not a folder")
+    check_output_folder(out, flag)
     if out.is_dir() and any(out.iterdir()) and not (out / "init.json").is_file():
         raise InputError(f"{flag} {out}: exists, is not empty and is not a sequence folder")
-    if not out.parent.exists():
-        raise InputError(f"{flag} {out}: folder {out.parent} does not exist")
 
 
 def replace_folder(tmp: Path, out: Path) -> None:
@@ -154,6 +151,7 @@ def synthesise(
     everything = np.concatenate([v for v in body.values()], 0)
     cameras = place_cameras(everything, views, rng)
     look = Look.random(rng)
+    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, umask_mode(directory=True))
     try:

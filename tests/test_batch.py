@@ -3,6 +3,7 @@
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -132,3 +133,65 @@ def test_a_stream_that_fails_stops_the_batch_with_its_own_error(seqs):
         hjm.track_batch(
             [seqs[0], broken, seqs[2]], particles=20, root="fixed", batch_size=3, chunk_size=8
         )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_hjm_batch_over_two_processes_matches_one(tmp_path, scene_sequence):
+    """Two localhost processes (jax.distributed), each tracking its share: the same tracks
+    as one process, every one written, one summary."""
+    frames, cam, truth = scene_sequence
+    root = tmp_path / "data"
+    for i, n in enumerate((12, 16, 10, 14, 9)):
+        make_folder(root / f"s{i}", frames[:n], cam, truth[:n])
+    opts = ["--particles", "20", "--root", "fixed", "--batch-size", "2"]
+    assert main(["batch", str(root), "--out", str(tmp_path / "one"), *opts]) == 0
+    port = _free_port()
+    cmd = [sys.executable, "-c", "import sys; from hjm_jax.cli import main; sys.exit(main())"]
+    procs = [
+        subprocess.Popen(
+            [*cmd, "batch", str(root), "--out", str(tmp_path / "two"), *opts]
+            + [
+                "--coordinator",
+                f"localhost:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert "tracked 5 of 5 sequences" in outs[0][0]
+    assert "process 1: tracked its share" in outs[1][0]
+    assert not any("Gloo" in o + e for o, e in outs)  # no native chatter
+    for i in range(5):
+        one = read_joint_csv(tmp_path / "one" / f"s{i}.csv")
+        np.testing.assert_array_equal(read_joint_csv(tmp_path / "two" / f"s{i}.csv"), one)
+    assert (tmp_path / "two" / "hjm-batch-summary.csv").read_text() == (
+        tmp_path / "one" / "hjm-batch-summary.csv"
+    ).read_text()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--num-processes", "2"], "go together"),
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "must be below"),
+        (["--distributed", "--process-id", "0"], "leave out"),
+    ],
+)
+def test_hjm_batch_process_options_are_checked(tmp_path, flags, message, capsys):
+    assert main(["batch", str(tmp_path), "--out", str(tmp_path / "o"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err

@@ -1,6 +1,7 @@
 """The `hjm` command line, in process: outputs, summaries, and bad input as one line, exit 2."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -171,15 +172,31 @@ def test_eval_length_mismatch(seq_dir, tmp_path, capsys):
 
 
 def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
+    """Every command answers bad input, flags or files, without loading JAX."""
+    broken = tmp_path / "broken"
+    shutil.copytree(seq_dir, broken)
+    (broken / "camera.json").write_text("{not json")
+    out = str(tmp_path / "o.csv")
+    cases = [
+        ["track", str(seq_dir), "--out", out, "--particles", "x"],
+        ["track", str(seq_dir), "--out", out, "--particles", "3000", "--method", "naive"],
+        ["track", str(broken), "--out", out],
+        ["track", str(seq_dir), "--out", "/proc/o.csv"],
+        ["batch", str(tmp_path / "missing"), "--out", str(tmp_path / "b")],
+        ["batch", str(seq_dir), "--out", str(tmp_path / "b"), "--num-processes", "2"],
+        ["synth", "no-such-motion", "--out", str(tmp_path / "s")],
+        ["eval", str(seq_dir / "truth.csv"), str(broken / "camera.json")],
+    ]
     code = (
         "import sys\n"
         "from hjm_jax.cli import main\n"
-        f"argv = ['track', {str(seq_dir)!r}, '--out', {str(tmp_path / 'o.csv')!r}]\n"
-        "rc = main(argv + ['--particles', 'x'])\n"
-        "assert rc == 2, rc\n"
-        "assert 'jax' not in sys.modules\n"
+        f"for argv in {cases!r}:\n"
+        "    assert main(argv) == 2, argv\n"
+        "    assert 'jax' not in sys.modules, argv\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert run.stderr.count("\n") == len(cases)
 
 
 def test_ctrl_c_leaves_nothing_and_says_how_far(seq_dir, tmp_path, capsys, monkeypatch):
@@ -196,3 +213,27 @@ def test_ctrl_c_leaves_nothing_and_says_how_far(seq_dir, tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "interrupted at frame 7 of 16" in err
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_outputs_in_unwritable_places_are_refused(seq_dir, tmp_path, capsys):
+    # /proc refuses new files even to root, whatever its permission bits say.
+    _one_line_error(
+        capsys, ["track", str(seq_dir), "--out", "/proc/o.csv"], contains="is not writable"
+    )
+    _one_line_error(
+        capsys, ["synth", "gesture", "--out", "/proc/hjm/seq"], contains="cannot create folders"
+    )
+    in_the_way = tmp_path / "file"
+    in_the_way.write_text("mine")
+    _one_line_error(
+        capsys,
+        ["batch", str(seq_dir), "--out", str(in_the_way / "out")],
+        contains="is a file, not a folder",
+    )
+    assert in_the_way.read_text() == "mine" and sorted(tmp_path.iterdir()) == [in_the_way]
+
+
+def test_output_folders_are_created_with_their_parents(tmp_path, capsys):
+    out = tmp_path / "new" / "deeper" / "seq"
+    assert main(["synth", "gesture", "--out", str(out), "--frames", "3"]) == 0
+    assert (out / "init.json").is_file() and (out / "truth.csv").is_file()

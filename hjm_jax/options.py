@@ -1,0 +1,73 @@
+"""Checks of the tracking options, and what they would cost, without JAX (the command line
+answers bad input before JAX is imported)."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .settings import Settings
+
+METHODS = ("hjm", "naive")
+ROOTS = ("tracked", "fixed")
+MAX_NAIVE_PARTICLES = 10**6
+
+
+def num_tracked(root: str) -> int:
+    return 3 if root == "tracked" else 2
+
+
+def check_options(particles: Any, method: str, root: str, seed: Any = 0) -> int:
+    """Validate the tracking options; return the particle count."""
+    if method not in METHODS:
+        raise InputError(f"--method: must be one of {', '.join(METHODS)}, got {method!r}")
+    if root not in ROOTS:
+        raise InputError(f"--root: must be one of {', '.join(ROOTS)}, got {root!r}")
+    if isinstance(particles, bool) or not isinstance(particles, (int, np.integer)):
+        raise InputError(f"--particles: must be a whole number, got {particles!r}")
+    if particles < 1:
+        raise InputError(f"--particles: must be at least 1, got {particles}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise InputError(f"--seed: must be a whole number from 0 to 2^32-1, got {seed!r}")
+    k = num_tracked(root)
+    if method == "naive" and particles**k > MAX_NAIVE_PARTICLES:
+        hint = " (try --root fixed)" if root == "tracked" else ""
+        raise InputError(
+            f"--particles: the naive filter would need N^K = {particles}^{k} = {particles**k:,} "
+            f"whole-arm particles, over {MAX_NAIVE_PARTICLES:,}{hint}"
+        )
+    return int(particles)
+
+
+def memory_needed(particles: int, method: str, root: str, settings: Settings, views: int) -> int:
+    """Rough peak bytes of one filter step: per scored particle, its samples and histogram."""
+    k = num_tracked(root)
+    samples = max(settings.samples_along * settings.samples_across, settings.patch_samples**2)
+    per_particle = views * (samples * 4 * 3 * 4 * 3 + settings.num_bins * 4 * 3)
+    if method == "naive":
+        scored = min(particles**k, settings.block_size)
+        carried = particles**k * k * 3 * 4 * 8
+    else:
+        scored = particles
+        carried = particles * k * 3 * 4 * 8
+    return scored * per_particle + carried
+
+
+def _physical_memory() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def check_memory(particles: int, method: str, root: str, settings: Settings, views: int) -> None:
+    need = memory_needed(particles, method, root, settings, views)
+    have = _physical_memory()
+    if need > have // 2:
+        raise InputError(
+            f"--particles: {particles} particles would need about {need / 2**30:.1f} GiB, "
+            f"more than half of this machine's {have / 2**30:.1f} GiB"
+        )
