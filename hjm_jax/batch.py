@@ -73,15 +73,18 @@ def run_batch(
     try:
         names = [str(Path(d.name) if d == folder else d.relative_to(folder)) for d in seq_dirs]
         mine = group.share(list(zip(names, seq_dirs, strict=True)))
-        rows, failed = _track_share(
-            folder,
-            out,
-            mine,
-            arm,
-            batch_size,
-            progress,
-            dict(particles=particles, method=method, root=root, seed=seed),
-        )
+        rows: list = []
+        failed: list[tuple[str, str]] = []
+        opts = dict(particles=particles, method=method, root=root, seed=seed)
+        try:
+            _track_share(folder, out, mine, arm, batch_size, progress, opts, rows, failed)
+        except KeyboardInterrupt:
+            print(
+                f"hjm batch: interrupted; {len(rows)} of {len(mine)} tracks written "
+                f"(each whole), no summary",
+                file=sys.stderr,
+            )
+            return 130
         every = distributed.gather(group, {"rows": rows, "failed": failed})
     finally:
         distributed.stop(group)
@@ -105,9 +108,9 @@ def _process_index() -> int:
     return jax.process_index()
 
 
-def _track_share(folder, out, share, arm, batch_size, progress, opts):
-    """Load, track and write `share` ((name, folder) pairs): (rows, failed) to summarise."""
-    failed: list[tuple[str, str]] = []
+def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, failed):
+    """Load, track and write `share` ((name, folder) pairs), adding to `rows` (written,
+    to summarise) and `failed` as it goes."""
     loaded = []
     for name, d in share:
         try:
@@ -129,34 +132,34 @@ def _track_share(folder, out, share, arm, batch_size, progress, opts):
             file=sys.stderr,
             leave=False,
         )
-    rows = []
-    for start in range(0, len(loaded), batch_size):
-        part = loaded[start : start + batch_size]
-        try:
-            tracks = track_batch([s for _, _, s in part], batch_size=batch_size, **opts)
-        except InputError:
-            # Something broke while reading frames: isolate it by tracking one by one.
-            tracks = []
-            for name, _, s in part:
-                try:
-                    tracks.append(track(s, **opts))
-                except InputError as e:
-                    tracks.append(None)
-                    failed.append((name, str(e)))
-                    print(f"hjm: {e}", file=sys.stderr)
-        for (name, d, s), tr in zip(part, tracks, strict=True):
-            if bar is not None:
-                bar.update(s.num_frames)
-            if tr is None:
-                continue
-            path = output_path(folder, d, out)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tr.save(path)
-            ev = evaluate(tr, s.truth) if s.truth is not None else None
-            rows.append((name, s.num_frames, _plain(ev)))
-    if bar is not None:
-        bar.close()
-    return rows, failed
+    update = bar.update if bar is not None else None
+    try:
+        for start in range(0, len(loaded), batch_size):
+            part = loaded[start : start + batch_size]
+            seqs = [s for _, _, s in part]
+            try:
+                tracks = track_batch(seqs, batch_size=batch_size, progress=update, **opts)
+            except InputError:
+                # Something broke while reading frames: isolate it by tracking one by one.
+                tracks = []
+                for name, _, s in part:
+                    try:
+                        tracks.append(track(s, **opts))
+                    except InputError as e:
+                        tracks.append(None)
+                        failed.append((name, str(e)))
+                        print(f"hjm: {e}", file=sys.stderr)
+            for (name, d, s), tr in zip(part, tracks, strict=True):
+                if tr is None:
+                    continue
+                path = output_path(folder, d, out)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tr.save(path)
+                ev = evaluate(tr, s.truth) if s.truth is not None else None
+                rows.append((name, s.num_frames, _plain(ev)))
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _plain(value):

@@ -107,3 +107,39 @@ def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, sc
         cam, body, background=procedural_background(h, w, rng), look=Look.random(rng), rng=rng
     )
     return frames, cam, truth
+
+
+def rendered_views(num_frames: int, seed: int, views: int, hide=()):
+    """(frames per view, cameras, truth) of the swing motion seen by `views` cameras placed
+    around it (640 x 480, skew and distortion); in frames `hide` a grey board covers the arm."""
+    from hjm_jax.render import Look, complete_body, procedural_background, render_view
+    from hjm_jax.synth import place_cameras
+
+    rng = np.random.default_rng(seed)
+    truth = swing_motion(num_frames, seed=seed)
+    body = complete_body(
+        {"right_shoulder": truth[:, 0], "right_elbow": truth[:, 1], "right_wrist": truth[:, 2]}
+    )
+    cams = place_cameras(np.concatenate(list(body.values())), views, rng)
+    look = Look.random(rng)
+    videos = []
+    for cam in cams:
+        w, h = cam.size
+        frames = render_view(
+            cam, body, background=procedural_background(h, w, rng), look=look, rng=rng
+        )
+        videos.append(cover_arm(frames, cam, truth, hide))
+    return videos, cams, truth
+
+
+def cover_arm(frames: np.ndarray, cam: Camera, truth: np.ndarray, hide) -> np.ndarray:
+    """`frames` with a grey board over the whole arm (and 25 px around) in frames `hide`."""
+    from hjm_jax.calibration import project_points
+
+    frames = frames.copy()
+    for t in hide:
+        px, _ = project_points(cam, truth[t])
+        lo = np.floor(px.min(0) - 25).astype(int).clip(0)
+        hi = np.ceil(px.max(0) + 25).astype(int)
+        frames[t, lo[1] : hi[1], lo[0] : hi[0]] = (128, 128, 128)
+    return frames

@@ -195,3 +195,31 @@ def test_hjm_batch_process_options_are_checked(tmp_path, flags, message, capsys)
     assert main(["batch", str(tmp_path), "--out", str(tmp_path / "o"), *flags]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_ctrl_c_during_hjm_batch_keeps_whole_tracks_and_says_so(
+    tmp_path, scene_sequence, capsys, monkeypatch
+):
+    import hjm_jax.tracking
+
+    frames, cam, truth = scene_sequence
+    root = tmp_path / "data"
+    for name in ("a", "b", "c"):
+        make_folder(root / name, frames[:8], cam, truth[:8])
+    calls = []
+    real = hjm_jax.tracking.track_batch
+
+    def interrupted_second_time(seqs, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(seqs, **kwargs)
+
+    monkeypatch.setattr(hjm_jax.tracking, "track_batch", interrupted_second_time)
+    out = tmp_path / "out"
+    argv = ["batch", str(root), "--out", str(out), "--particles", "10", "--root", "fixed"]
+    assert main([*argv, "--batch-size", "1"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted; 1 of 3 tracks written" in err
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv"]  # whole, no temporary files
+    assert read_joint_csv(out / "a.csv").shape == (8, 3, 3)
