@@ -90,9 +90,12 @@ def start(group: ProcessGroup) -> None:
                 process_id=group.index,
             )
     except (RuntimeError, ValueError) as e:
-        where = group.coordinator or "the cluster environment"
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputError(f"--coordinator {where}: could not join the processes ({first})") from e
+        if group.coordinator is None:
+            raise InputError(f"--distributed: no cluster found to join ({first})") from e
+        raise InputError(
+            f"--coordinator {group.coordinator}: could not join the processes ({first})"
+        ) from e
 
 
 def stop(group: ProcessGroup) -> None:

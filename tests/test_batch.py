@@ -223,3 +223,20 @@ def test_ctrl_c_during_hjm_batch_keeps_whole_tracks_and_says_so(
     assert err.count("\n") == 1 and "interrupted; 1 of 3 tracks written" in err
     assert sorted(p.name for p in out.iterdir()) == ["a.csv"]  # whole, no temporary files
     assert read_joint_csv(out / "a.csv").shape == (8, 3, 3)
+
+
+def test_hjm_batch_distributed_outside_a_cluster_says_so(tmp_path, scene_sequence):
+    frames, cam, truth = scene_sequence
+    make_folder(tmp_path / "data" / "a", frames[:4], cam, truth[:4])
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
+    run = subprocess.run(
+        [sys.executable, "-c", "import sys; from hjm_jax.cli import main; sys.exit(main())"]
+        + ["batch", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--distributed"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2
+    assert run.stderr.count("\n") == 1 and "--distributed: no cluster found" in run.stderr
+    assert not (tmp_path / "out").exists()
