@@ -91,21 +91,15 @@ def run_batch(
     order = {name: i for i, name in enumerate(names)}
     rows = sorted((r for e in every for r in e["rows"]), key=lambda r: order[r[0]])
     failed = sorted((f for e in every for f in e["failed"]), key=lambda f: order[f[0]])
-    if group.single or _process_index() == 0:
+    if distributed.rank(group) == 0:
         write_summary(out, rows, failed, arm)
         print(
             f"tracked {len(rows)} of {len(seq_dirs)} sequences into {out}"
             + (f"; {len(failed)} failed" if failed else "")
         )
     else:
-        print(f"process {_process_index()}: tracked its share into {out}")
+        print(f"process {distributed.rank(group)}: tracked its share into {out}")
     return 2 if failed else 0
-
-
-def _process_index() -> int:
-    import jax
-
-    return jax.process_index()
 
 
 def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, failed):
@@ -156,21 +150,10 @@ def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, fail
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tr.save(path)
                 ev = evaluate(tr, s.truth) if s.truth is not None else None
-                rows.append((name, s.num_frames, _plain(ev)))
+                rows.append((name, s.num_frames, ev))
     finally:
         if bar is not None:
             bar.close()
-
-
-def _plain(value):
-    """`value` with NumPy scalars and arrays as Python numbers and lists (JSON-able)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray | np.generic):
-        return value.tolist()
-    return value
 
 
 def write_summary(out: Path, rows, failed, arm: str) -> None:

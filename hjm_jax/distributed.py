@@ -41,7 +41,7 @@ class ProcessGroup(NamedTuple):
             return list(items)
         import jax
 
-        return list(items[jax.process_index() :: jax.process_count()])
+        return list(items[rank(self) :: jax.process_count()])
 
 
 ONE_PROCESS = ProcessGroup()
@@ -96,6 +96,15 @@ def start(group: ProcessGroup) -> None:
         raise InputError(
             f"--coordinator {group.coordinator}: could not join the processes ({first})"
         ) from e
+
+
+def rank(group: ProcessGroup) -> int:
+    """This process's index among the group's (0 for a single process)."""
+    if group.single:
+        return 0
+    import jax
+
+    return jax.process_index()
 
 
 def stop(group: ProcessGroup) -> None:

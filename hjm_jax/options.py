@@ -16,6 +16,13 @@ ROOTS = ("tracked", "fixed")
 MAX_NAIVE_PARTICLES = 10**6
 
 
+def check_positive_whole(name: str, value: Any) -> int:
+    """`value` if it is a whole number of at least 1, else InputError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise InputError(f"{name}: must be a positive whole number, got {value!r}")
+    return int(value)
+
+
 def num_tracked(root: str) -> int:
     return 3 if root == "tracked" else 2
 

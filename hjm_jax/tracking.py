@@ -8,6 +8,7 @@ what comes out. The key of frame t is `fold_in(key, t)`.
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 import threading
 import time
@@ -30,12 +31,11 @@ from .arm import (
     similarity_of,
 )
 from .base import Recovery, scan_frames
-from .errors import InputError
 from .hjm_filter import make_hjm_filter
 from .io import write_joint_csv, write_json
 from .joints import joint_names
 from .naive_filter import make_naive_filter
-from .options import check_memory, check_options, num_tracked
+from .options import check_memory, check_options, check_positive_whole, num_tracked
 from .sequence import Sequence, aligned_empty
 from .settings import Settings
 
@@ -147,12 +147,12 @@ def _run_chunk_batch(key, state, frames, frame_indices, valid, scene, **static):
     )
 
 
-def _check_common(particles, method, root, seed, settings, chunk_size, views):
+def _check_common(particles, method, root, seed, settings, chunk_size, views, at_once=1):
+    """Validated settings and particle count; memory checked for `at_once` sequences."""
     settings = (settings or Settings()).validate()
     particles = check_options(particles, method, root, seed)
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-        raise InputError(f"chunk_size: must be a positive whole number, got {chunk_size!r}")
-    check_memory(particles, method, root, settings, views)
+    check_positive_whole("chunk_size", chunk_size)
+    check_memory(particles * at_once, method, root, settings, views)
     return settings, particles
 
 
@@ -220,11 +220,11 @@ def track_batch(
     seqs = list(seqs)
     if not seqs:
         return []
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise InputError(f"--batch-size: must be a positive whole number, got {batch_size!r}")
+    check_positive_whole("--batch-size", batch_size)
     views = max(s.num_views for s in seqs)
-    settings, particles = _check_common(particles, method, root, seed, settings, chunk_size, views)
-    check_memory(particles * batch_size, method, root, settings, views)
+    settings, particles = _check_common(
+        particles, method, root, seed, settings, chunk_size, views, at_once=batch_size
+    )
     static = dict(settings=settings, method=method, root=root, num_particles=particles)
     width = jax.local_device_count()  # sequences per program: one per device
     groups: dict[tuple, list[int]] = {}
@@ -311,17 +311,13 @@ def _drive(seqs, seed, static, chunk_size, progress, *, batched, stop=None):
     # Chunk buffers are reused in turn: fresh ones cost a page fault per 4 KiB (measured
     # 0.36 ms a 640x480 frame, more than converting it). A buffer is refilled only after
     # the chunk that read it has been collected, two chunks later.
-    ring = [aligned_empty((num, chunk_size, views, height, width), np.uint32) for _ in range(2)]
-    turn = [0]
+    ring = itertools.cycle(
+        [aligned_empty((num, chunk_size, views, height, width), np.uint32) for _ in range(2)]
+    )
 
-    def read(size):
-        """(counts per entry, buffer (num, size, V, H, W)) of the next `size` frames."""
+    def read(buf):
+        """(counts per entry, `buf` (num, n, V, H, W)) filled with the next n frames."""
         t0 = time.perf_counter()
-        if size == chunk_size:
-            buf = ring[turn[0] % 2]
-            turn[0] += 1
-        else:
-            buf = aligned_empty((num, size, views, height, width), np.uint32)
         counts = []
         with _cv.single_threaded():
             for b, r in enumerate(readers):
@@ -333,7 +329,7 @@ def _drive(seqs, seed, static, chunk_size, progress, *, batched, stop=None):
         timing["decode_s"] += time.perf_counter() - t0
         return np.array(counts), buf
 
-    _, frame0 = read(1)
+    _, frame0 = read(aligned_empty((num, 1, views, height, width), np.uint32))
     for b, s in enumerate(seqs):
         if s is None:
             frame0[b] = frame0[0]  # padding entries run on a copy of a real one, masked out
@@ -377,7 +373,7 @@ def _drive(seqs, seed, static, chunk_size, progress, *, batched, stop=None):
     while done < lengths.max():
         if stop is not None and stop.is_set():
             raise _Stopped
-        counts, frames = read(chunk_size)
+        counts, frames = read(next(ring))
         t0 = time.perf_counter()
         ts = np.broadcast_to(np.arange(done, done + chunk_size, dtype=np.int32), (num, chunk_size))
         valid = np.arange(chunk_size)[None, :] < counts[:, None]

@@ -240,3 +240,11 @@ def test_hjm_batch_distributed_outside_a_cluster_says_so(tmp_path, scene_sequenc
     assert run.returncode == 2
     assert run.stderr.count("\n") == 1 and "--distributed: no cluster found" in run.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "4"])
+def test_chunk_and_batch_sizes_must_be_positive_whole_numbers(seqs, bad):
+    with pytest.raises(hjm.InputError, match="chunk_size: must be a positive whole number"):
+        hjm.track(seqs[0], particles=10, chunk_size=bad)
+    with pytest.raises(hjm.InputError, match="--batch-size: must be a positive whole number"):
+        hjm.track_batch(seqs, particles=10, batch_size=bad)
