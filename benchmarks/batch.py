@@ -18,9 +18,9 @@ import jax
 import numpy as np
 
 import hjm_jax as hjm
-from hjm_jax.motions import BUILT_IN, built_in
-from hjm_jax.render import Look, complete_body, procedural_background, render_view
-from hjm_jax.synth import place_cameras
+from hjm_jax.scenes.motions import BUILT_IN, built_in
+from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
+from hjm_jax.scenes.synth import place_cameras
 
 
 def sequences(count: int, frames: int) -> list[hjm.Sequence]:

@@ -7,10 +7,10 @@ from collections.abc import Iterator
 import numpy as np
 
 import hjm_jax as hjm
-from hjm_jax.motions import built_in
-from hjm_jax.render import Look, complete_body, procedural_background, render_view
-from hjm_jax.sequence import FrameSource
-from hjm_jax.synth import place_cameras
+from hjm_jax.data.sequence import FrameSource
+from hjm_jax.scenes.motions import built_in
+from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
+from hjm_jax.scenes.synth import place_cameras
 
 
 class LoopingFrames(FrameSource):

@@ -28,9 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import hjm_jax as hjm
-from hjm_jax import tracking
-from hjm_jax.motions import built_in
-from hjm_jax.synth import synthesise
+from hjm_jax.arm import projection
+from hjm_jax.scenes.motions import built_in
+from hjm_jax.scenes.synth import synthesise
+from hjm_jax.tracking import programs
+from hjm_jax.tracking.options import resolve
 
 SEED_TABLE2 = {200: (3029, 14653), 150: (2066, 8650), 100: (1882, 5253), 50: (878, 2830)}
 SEED_TABLE3_WRIST = {  # N: {axis: (HJM mean, std, standard PF mean, std)}
@@ -92,10 +94,16 @@ def decode(seq: hjm.Sequence) -> tuple[np.ndarray, float]:
 
 def time_filter(seq, packed, method, n, repeats, frames, root="fixed"):
     """(compile s, [ms/frame per repeat]) of one chunk of `frames` frames on the device."""
-    static = dict(settings=hjm.Settings(), method=method, root=root, num_particles=n)
-    cams = tracking.camera_lib.stack(seq.cameras)
-    scene, state0 = tracking._start(
-        jnp.asarray(packed[0]), cams, jnp.asarray(seq.init, jnp.float32), **static
+    options = resolve(n, method, root, views=seq.num_views)
+    static = programs.Static(options.settings.static(), method, options.chain, n)
+    cams = projection.stack(seq.cameras)
+    scene, state0 = programs.start_jit(
+        jnp.asarray(packed[0]),
+        cams,
+        jnp.asarray(seq.init, jnp.float32),
+        jnp.asarray(seq.view_weights, jnp.float32),
+        options.settings.traced(),
+        static=static,
     )
     chunk = jnp.asarray(packed[1 : 1 + frames])
     ts = jnp.arange(1, 1 + frames, dtype=jnp.int32)
@@ -106,7 +114,7 @@ def time_filter(seq, packed, method, n, repeats, frames, root="fixed"):
         state = jax.tree.map(jnp.copy, state0)
         jax.block_until_ready(state)
         t0 = time.perf_counter()
-        out = tracking._run_chunk(key, state, chunk, ts, valid, scene, **static)
+        out = programs.run_chunk_jit(key, state, chunk, ts, valid, scene, static=static)
         jax.block_until_ready(out)
         return time.perf_counter() - t0
 

@@ -10,26 +10,31 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from .calibration import Camera
-from .errors import InputError
-from .evaluation import evaluate
-from .io import load_camera
-from .sequence import Sequence, load_sequence
-from .settings import Settings
+from hjm_jax.data.calibration import Camera
+from hjm_jax.data.track import Track
+from hjm_jax.errors import InputError
+from hjm_jax.settings import Recovery, Settings, Term
 
 __version__ = "0.1.0"
 
+# Imported on first use: the file layer and OpenCV (`load_*`, `Sequence`), the JAX core
+# (`track*`). The core's own modules import this package without pulling in either.
 _LAZY = {
-    "track": "hjm_jax.tracking",
-    "Track": "hjm_jax.tracking",
-    "track_batch": "hjm_jax.tracking",
+    "Sequence": "hjm_jax.data.sequence",
+    "load_sequence": "hjm_jax.data.sequence",
+    "load_camera": "hjm_jax.data.files",
+    "evaluate": "hjm_jax.data.evaluation",
+    "track": "hjm_jax.tracking.api",
+    "track_batch": "hjm_jax.tracking.api",
 }
 
 __all__ = [
     "Camera",
     "InputError",
+    "Recovery",
     "Sequence",
     "Settings",
+    "Term",
     "Track",
     "__version__",
     "evaluate",

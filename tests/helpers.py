@@ -7,7 +7,7 @@ import contextlib
 import jax
 import numpy as np
 
-from hjm_jax.calibration import Camera, camera_from_dict, rodrigues
+from hjm_jax.data.calibration import Camera, camera_from_dict, rodrigues
 
 SPEC_CAMERA = {
     "width": 640,
@@ -94,7 +94,7 @@ def scaled_camera(scale: float = 0.5) -> Camera:
 
 def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, scale: float = 0.5):
     """(frames (T, H, W, 3), camera, truth (T, 3, 3)) rendered by the package's renderer."""
-    from hjm_jax.render import Look, complete_body, procedural_background, render_view
+    from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
 
     rng = np.random.default_rng(seed)
     truth = swing_motion(num_frames, fps=fps, seed=seed)
@@ -112,8 +112,8 @@ def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, sc
 def rendered_views(num_frames: int, seed: int, views: int, hide=()):
     """(frames per view, cameras, truth) of the swing motion seen by `views` cameras placed
     around it (640 x 480, skew and distortion); in frames `hide` a grey board covers the arm."""
-    from hjm_jax.render import Look, complete_body, procedural_background, render_view
-    from hjm_jax.synth import place_cameras
+    from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
+    from hjm_jax.scenes.synth import place_cameras
 
     rng = np.random.default_rng(seed)
     truth = swing_motion(num_frames, seed=seed)
@@ -134,7 +134,7 @@ def rendered_views(num_frames: int, seed: int, views: int, hide=()):
 
 def cover_arm(frames: np.ndarray, cam: Camera, truth: np.ndarray, hide) -> np.ndarray:
     """`frames` with a grey board over the whole arm (and 25 px around) in frames `hide`."""
-    from hjm_jax.calibration import project_points
+    from hjm_jax.data.calibration import project_points
 
     frames = frames.copy()
     for t in hide:

@@ -8,11 +8,10 @@ from helpers import SPEC_CAMERA, count_compiles
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjm_jax import appearance
-from hjm_jax.arm import limb_similarity
-from hjm_jax.calibration import camera_from_dict
-from hjm_jax.camera import to_device
-from hjm_jax.settings import Settings
+from hjm_jax.arm import appearance, likelihood
+from hjm_jax.arm.projection import stack
+from hjm_jax.data.calibration import camera_from_dict
+from hjm_jax.settings import Settings, Term
 
 
 def _image(seed=0, h=48, w=64):
@@ -167,7 +166,7 @@ def test_bhattacharyya_less_than_one_for_different():
 
 
 def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
-    cam = to_device(camera_from_dict(SPEC_CAMERA))
+    cam = stack([camera_from_dict(SPEC_CAMERA)])
     # A smooth ramp from red (left) to blue (right) that the limb lies across.
     ramp = np.clip((np.arange(640) - 150) / 300.0, 0, 1)[None, :, None]
     img = (1 - ramp) * np.array([200, 40, 40]) + ramp * np.array([40, 40, 200])
@@ -176,7 +175,15 @@ def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
     shoulder = jnp.array([-200.0, 0.0, 1450.0])
     wrist = jnp.array([40.0, 0.0, 1450.0])
     ref = appearance.soft_histogram(jnp.array([[200.0, 40.0, 40.0]]), jnp.ones(1), 8, 0.5)
-    f = lambda p: limb_similarity(s, img, cam, ref, shoulder, p)  # noqa: E731
+    limb = Term("limb", "limb", (0, 1), factors=(1,))
+    table = likelihood.Table((limb,), (limb,), (0,))
+
+    def f(p):
+        pose = jnp.stack([shoulder, p, p])
+        return likelihood.term_scores(
+            s, table, (0,), img[None], cam, ref[None, None], jnp.ones(1), pose, kind="soft"
+        )[0]
+
     g = np.asarray(jax.jit(jax.grad(f))(wrist))
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
     # Pulling the wrist back onto the red side raises the similarity: the gradient says so.
@@ -202,3 +209,24 @@ def test_vmapped_region_histogram_matches_loop_and_does_not_recompile():
     with count_compiles() as n:
         batched(shifted, ends).block_until_ready()
     assert n[0] == 0
+
+
+@pytest.mark.parametrize(
+    "kind, interpolation", [("hard", "nearest"), ("hard", "bilinear"), ("soft", "bilinear")]
+)
+def test_batched_region_histograms_match_region_by_region(kind, interpolation):
+    """Many regions over views of different sizes in one call equal `region_histogram` run
+    region by region on each region's own view (the loop is the reference)."""
+    rng = np.random.default_rng(11)
+    frames = jnp.stack([appearance.pack_rgb(jnp.asarray(_image(s, 90, 120))) for s in (1, 2)])
+    sizes = jnp.array([[120.0, 90.0], [100.0, 70.0]])  # view 1 is padded to 120 x 90
+    views = jnp.array([0, 1, 1, 0, 1], jnp.int32)
+    xs = jnp.asarray(rng.uniform(-10, 130, (5, 40)), jnp.float32)
+    ys = jnp.asarray(rng.uniform(-10, 100, (5, 40)), jnp.float32)
+    ws = jnp.asarray(rng.uniform(0, 1, (5, 40)), jnp.float32)
+    opts = dict(bins=6, kind=kind, bandwidth=0.5, interpolation=interpolation)
+    out = np.asarray(appearance.region_histograms(frames, sizes, views, xs, ys, ws, **opts))
+    for r in range(5):
+        v = int(views[r])
+        want = appearance.region_histogram(frames[v], sizes[v], xs[r], ys[r], ws[r], **opts)
+        np.testing.assert_allclose(out[r], np.asarray(want), atol=1e-6)

@@ -13,9 +13,9 @@ import pytest
 from test_io import make_folder
 
 import hjm_jax as hjm
-from hjm_jax.cli import main
-from hjm_jax.io import read_joint_csv
-from hjm_jax.sequence import ArrayFrames
+from hjm_jax.app.cli import main
+from hjm_jax.data.files import read_joint_csv
+from hjm_jax.data.sequence import ArrayFrames
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,7 @@ def test_hjm_batch_over_two_processes_matches_one(tmp_path, scene_sequence):
     opts = ["--particles", "20", "--root", "fixed", "--batch-size", "2"]
     assert main(["batch", str(root), "--out", str(tmp_path / "one"), *opts]) == 0
     port = _free_port()
-    cmd = [sys.executable, "-c", "import sys; from hjm_jax.cli import main; sys.exit(main())"]
+    cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
     procs = [
         subprocess.Popen(
             [*cmd, "batch", str(root), "--out", str(tmp_path / "two"), *opts]
@@ -200,14 +200,14 @@ def test_hjm_batch_process_options_are_checked(tmp_path, flags, message, capsys)
 def test_ctrl_c_during_hjm_batch_keeps_whole_tracks_and_says_so(
     tmp_path, scene_sequence, capsys, monkeypatch
 ):
-    import hjm_jax.tracking
+    import hjm_jax.tracking.api
 
     frames, cam, truth = scene_sequence
     root = tmp_path / "data"
     for name in ("a", "b", "c"):
         make_folder(root / name, frames[:8], cam, truth[:8])
     calls = []
-    real = hjm_jax.tracking.track_batch
+    real = hjm_jax.tracking.api.track_batch
 
     def interrupted_second_time(seqs, **kwargs):
         calls.append(1)
@@ -215,7 +215,7 @@ def test_ctrl_c_during_hjm_batch_keeps_whole_tracks_and_says_so(
             raise KeyboardInterrupt
         return real(seqs, **kwargs)
 
-    monkeypatch.setattr(hjm_jax.tracking, "track_batch", interrupted_second_time)
+    monkeypatch.setattr(hjm_jax.tracking.api, "track_batch", interrupted_second_time)
     out = tmp_path / "out"
     argv = ["batch", str(root), "--out", str(out), "--particles", "10", "--root", "fixed"]
     assert main([*argv, "--batch-size", "1"]) == 130
@@ -230,7 +230,7 @@ def test_hjm_batch_distributed_outside_a_cluster_says_so(tmp_path, scene_sequenc
     make_folder(tmp_path / "data" / "a", frames[:4], cam, truth[:4])
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
     run = subprocess.run(
-        [sys.executable, "-c", "import sys; from hjm_jax.cli import main; sys.exit(main())"]
+        [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
         + ["batch", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--distributed"],
         env=env,
         capture_output=True,

@@ -9,8 +9,8 @@ from helpers import SPEC_CAMERA, count_compiles, random_camera
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjm_jax.calibration import camera_from_dict, project_points
-from hjm_jax.camera import project, to_device
+from hjm_jax.arm.projection import project, to_device
+from hjm_jax.data.calibration import camera_from_dict, project_points
 
 
 def _points(rng, n=200):

@@ -10,8 +10,8 @@ import pytest
 from test_io import make_folder
 
 from hjm_jax import __version__
-from hjm_jax.cli import main
-from hjm_jax.io import read_joint_csv
+from hjm_jax.app.cli import main
+from hjm_jax.data.files import read_joint_csv
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +189,7 @@ def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
     ]
     code = (
         "import sys\n"
-        "from hjm_jax.cli import main\n"
+        "from hjm_jax.app.cli import main\n"
         f"for argv in {cases!r}:\n"
         "    assert main(argv) == 2, argv\n"
         "    assert 'jax' not in sys.modules, argv\n"
@@ -200,14 +200,14 @@ def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
 
 
 def test_ctrl_c_leaves_nothing_and_says_how_far(seq_dir, tmp_path, capsys, monkeypatch):
-    import hjm_jax.tracking
+    import hjm_jax.tracking.api
 
-    def interrupted(seq, progress=None, **kwargs):
+    def interrupted(seq, options, progress=None):
         progress(1)
         progress(6)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(hjm_jax.tracking, "track", interrupted)
+    monkeypatch.setattr(hjm_jax.tracking.api, "track_with", interrupted)
     out = tmp_path / "t.csv"
     assert main(["track", str(seq_dir), "--out", str(out)]) == 130
     err = capsys.readouterr().err

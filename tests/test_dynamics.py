@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjm_jax.dynamics import (
+from hjm_jax.arm.dynamics import (
     fit_ar2,
     init_velocity,
     predict_relative,

@@ -6,38 +6,54 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjm_jax.base import ChainModel, scan_frames, weighted_mean
-from hjm_jax.hjm_filter import make_hjm_filter
-from hjm_jax.naive_filter import make_naive_filter
+from hjm_jax.filters.base import ChainModel, Scored, scan_frames, weighted_mean
+from hjm_jax.filters.hjm import make_hjm_filter
+from hjm_jax.filters.naive import make_naive_filter
 
 A, Q, R = 0.9, 4.0, 9.0  # x_t = A x_{t-1} + N(0, Q); y_t = x_t + N(0, R), per coordinate
 T, K = 15, 2
 
 
-def toy_model() -> ChainModel:
+class ToyModel:
     """Two joints of a chain with independent linear-Gaussian dynamics and observations:
-    the hierarchical factorisation is then exact, so both filters must match a Kalman filter."""
+    the hierarchical factorisation is then exact, so both filters must match a Kalman filter.
+    Written against the `ChainModel` protocol only, like the arm model."""
 
-    def propose(key, j, x_prev, parent_prev, parent_now, dynamics, spread):
-        return A * x_prev + jnp.sqrt(Q) * jax.random.normal(key, x_prev.shape, x_prev.dtype)
+    parents = (-1, 0)
+    lost_similarity = jnp.float32(-jnp.inf)
 
-    def log_likelihood(j, x, parent_now, dynamics, obs):
+    def init_dynamics(self, estimates):
+        return jnp.zeros((), estimates.dtype)
+
+    def update_dynamics(self, dynamics, estimates, lost):
+        return dynamics
+
+    def predict(self, j, x, parent_prev, parent_now, dynamics):
+        return A * x
+
+    def perturb(self, key, j, x, parent_now, spread):
+        return x + jnp.sqrt(Q) * jax.random.normal(key, x.shape, x.dtype)
+
+    def log_likelihood(self, j, x, obs):
         return -0.5 * jnp.sum((obs[j] - x) ** 2, -1) / R
 
-    def joint_log_likelihood(x, dynamics, obs):
-        return -0.5 * jnp.sum((obs[None] - x) ** 2, (-1, -2)) / R
+    def score(self, j, x, current, dynamics, obs):
+        ll = self.log_likelihood(j, x, obs)
+        return Scored(ll, ll)
 
-    return ChainModel(
-        parents=(-1, 0),
-        init_dynamics=lambda est: jnp.zeros((), est.dtype),
-        update_dynamics=lambda dyn, est, lost: dyn,
-        propose=propose,
-        log_likelihood=log_likelihood,
-        joint_log_likelihood=joint_log_likelihood,
-        estimate=lambda j, mean, parent: mean,
-        lost_below=(-1e9, -1e9),
-        joint_lost_below=-1e9,
-    )
+    def score_chain(self, x, dynamics, obs):
+        ll = -0.5 * jnp.sum((obs[None] - x) ** 2, (-1, -2)) / R
+        return Scored(ll, ll)
+
+    def estimate(self, j, mean, parent_estimate):
+        return mean
+
+    def refine(self, j, estimate, current, dynamics, obs):
+        return estimate
+
+
+def toy_model() -> ChainModel:
+    return ToyModel()
 
 
 def kalman(x0, ys):
@@ -156,7 +172,8 @@ def test_padded_frames_leave_state_untouched():
 
 
 def test_nan_likelihoods_never_reach_the_estimates():
-    model = toy_model()._replace(log_likelihood=lambda j, x, p, d, o: jnp.full(x.shape[0], jnp.nan))
+    model = toy_model()
+    model.log_likelihood = lambda j, x, obs: jnp.full(x.shape[0], jnp.nan)
     filt = make_hjm_filter(model, num_particles=32)
     state = filt.init(jax.random.PRNGKey(0), jnp.zeros((K, 3), jnp.float32))
     state, info = jax.jit(filt.step)(jax.random.PRNGKey(1), state, jnp.zeros((K, 3), jnp.float32))

@@ -8,7 +8,7 @@ import pytest
 from helpers import SPEC_CAMERA
 
 import hjm_jax as hjm
-from hjm_jax.io import natural_key, read_joint_csv, write_joint_csv
+from hjm_jax.data.files import natural_key, read_joint_csv, write_joint_csv
 
 
 def _write(path, data):

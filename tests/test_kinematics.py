@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjm_jax.joints import bone_lengths, joint_names
-from hjm_jax.kinematics import sphere_project
+from hjm_jax.arm.kinematics import sphere_project
+from hjm_jax.joints import chain, joint_names
 
 finite = st.floats(-2000, 2000, allow_nan=False, width=32)
 
@@ -47,7 +47,15 @@ def test_degenerate_point_is_safe_with_finite_gradient():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
-def test_bone_lengths_and_names():
-    pose = np.array([[0, 0, 0], [0, 0, -290.0], [250.0, 0, -290.0]])
-    np.testing.assert_allclose(bone_lengths(pose), [290.0, 250.0])
+def test_chain_of_each_root_and_names():
     assert joint_names("left") == ("left_shoulder", "left_elbow", "left_wrist")
+    tracked, fixed = chain("tracked"), chain("fixed")
+    assert (tracked.tracked, tracked.parents, tracked.root) == ((0, 1, 2), (-1, 0, 1), "tracked")
+    assert (fixed.tracked, fixed.parents, fixed.root) == ((1, 2), (-1, 0), "fixed")
+    assert fixed.names("left") == ["left_elbow", "left_wrist"]
+    init = np.arange(9.0).reshape(3, 3)
+    moved = np.full((4, 2, 3), -1.0)
+    full = fixed.full_pose(moved, init)
+    assert full.shape == (4, 3, 3)
+    np.testing.assert_array_equal(full[:, 0], np.broadcast_to(init[0], (4, 3)))
+    np.testing.assert_array_equal(full[:, 1:], moved)

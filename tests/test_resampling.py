@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hjm_jax.resampling import RESAMPLERS
+from hjm_jax.filters.resampling import RESAMPLERS
 
 NUM_KEYS = 4000
 

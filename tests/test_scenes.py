@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from helpers import random_camera
 
-from hjm_jax import motions
-from hjm_jax.cli import main
-from hjm_jax.render import ViewRenderer
-from hjm_jax.sequence import load_sequence
+from hjm_jax.app.cli import main
+from hjm_jax.data.sequence import load_sequence
+from hjm_jax.scenes import motions
+from hjm_jax.scenes.render import ViewRenderer
 
 
 def _cv2_with_skew(cam, pts):
@@ -158,7 +158,7 @@ def test_synth_with_a_photo_background(tmp_path):
 
 
 def test_demo_end_to_end(tmp_path):
-    from hjm_jax import demo
+    from hjm_jax.app import demo
 
     out = tmp_path / "demo"
     lines = []

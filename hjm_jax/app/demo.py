@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import check_output_folder
+from hjm_jax.data.files import check_output_folder
+from hjm_jax.errors import InputError
 
 DEMO_MOTION = "reach"
 DEMO_FRAMES = 200
@@ -40,7 +40,7 @@ def error_plot(path: Path, track, truth, baseline) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .io import atomic_path
+    from hjm_jax.data.files import atomic_path
 
     err = np.linalg.norm(track.joints - truth, axis=-1)
     still = np.linalg.norm(baseline - truth, axis=-1)
@@ -65,11 +65,11 @@ def run(
     out: str = "hjm-demo", *, frames: int = DEMO_FRAMES, motion: str = DEMO_MOTION, log=print
 ) -> dict:
     """Run the demo into `out`; returns the summary it prints."""
-    from . import motions, synth
-    from .evaluation import evaluate
-    from .overlay import write_overlay
-    from .sequence import load_sequence
-    from .tracking import track
+    from hjm_jax.app.overlay import write_overlay
+    from hjm_jax.data.evaluation import evaluate
+    from hjm_jax.data.sequence import load_sequence
+    from hjm_jax.scenes import motions, synth
+    from hjm_jax.tracking.api import track
 
     out = Path(out)
     prepare(out)

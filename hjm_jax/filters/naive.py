@@ -10,20 +10,20 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .base import (
+from hjm_jax.filters.base import (
     ChainModel,
     Filter,
     FilterState,
-    Recovery,
     StepInfo,
+    best_of,
     initial_state,
     resample_particles,
     reweight,
-    safe_log_likelihood,
     trusted_weights,
     update_spread,
     weighted_mean,
 )
+from hjm_jax.settings import Recovery
 
 
 def make_naive_filter(
@@ -58,45 +58,35 @@ def make_naive_filter(
         for j, parent in enumerate(parents):
             parent_prev = prev[:, parent] if parent >= 0 else None
             parent_now = joints[parent] if parent >= 0 else None
-            joints.append(
-                model.propose(
-                    propose_keys[j],
-                    j,
-                    prev[:, j],
-                    parent_prev,
-                    parent_now,
-                    state.dynamics,
-                    state.spread[j],
-                )
-            )
+            x = model.predict(j, prev[:, j], parent_prev, parent_now, state.dynamics)
+            joints.append(model.perturb(propose_keys[j], j, x, parent_now, state.spread[j]))
         x = jnp.stack(joints, axis=1)
-        ll = safe_log_likelihood(model.joint_log_likelihood(x, state.dynamics, obs))
+        scored = model.score_chain(x, state.dynamics, obs)
+        ll, (top_ll, top_sim), lost_all = best_of(scored, model.lost_similarity)
         logw, log_ev, ess = reweight(base, ll)
-        best = jnp.max(ll)
         # One particle set: the whole arm is lost or found together.
-        lost_all = best < model.joint_lost_below
         logw = trusted_weights(lost_all, base, logw)
         lost = jnp.full((num_joints,), lost_all)
         means = weighted_mean(logw, x)
-        estimates = []
+        current = state.estimates
         for j, parent in enumerate(parents):
-            estimates.append(
-                model.estimate(j, means[j], estimates[parent] if parent >= 0 else None)
-            )
-        estimates = jnp.stack(estimates)
+            est = model.estimate(j, means[j], current[parent] if parent >= 0 else None)
+            current = current.at[j].set(model.refine(j, est, current, state.dynamics, obs))
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
             log_weights=logw,
-            estimates=estimates,
-            dynamics=model.update_dynamics(state.dynamics, estimates, lost),
+            estimates=current,
+            dynamics=model.update_dynamics(state.dynamics, current, lost),
             spread=spread,
             lost_run=lost_run,
         )
+        every = lambda v: jnp.full((num_joints,), v)  # noqa: E731
         info = StepInfo(
-            ess=jnp.full((num_joints,), ess),
-            log_evidence=jnp.full((num_joints,), log_ev),
-            max_log_likelihood=jnp.full((num_joints,), best),
+            ess=every(ess),
+            log_evidence=every(log_ev),
+            max_log_likelihood=every(top_ll),
+            similarity=every(top_sim),
             lost=lost,
         )
         return new_state, info

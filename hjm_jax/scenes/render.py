@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._cv import cv2
-from .calibration import Camera
+from hjm_jax.data.calibration import Camera
+from hjm_jax.data.opencv import cv2
 
 # Body points a motion may give; the arm's three joints are always there.
 BODY_POINTS = (

@@ -10,10 +10,10 @@ import os
 
 import numpy as np
 
-from ._cv import cv2
-from .calibration import Camera, project_points
-from .errors import InputError
-from .io import atomic_path
+from hjm_jax.data.calibration import Camera, project_points
+from hjm_jax.data.files import atomic_path
+from hjm_jax.data.opencv import cv2
+from hjm_jax.errors import InputError
 
 TRACK_COLOUR = (255, 60, 40)  # RGB
 TRUTH_COLOUR = (40, 255, 80)

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cv import cv2
-from .calibration import Camera, camera_from_dict
-from .errors import InputError
-from .io import check_output_folder, umask_mode, write_joint_csv
-from .joints import joint_names
-from .render import Look, complete_body, procedural_background, render_view
+from hjm_jax.data.calibration import Camera, camera_from_dict
+from hjm_jax.data.files import check_output_folder, umask_mode, write_joint_csv
+from hjm_jax.data.opencv import cv2
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
+from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
 
 WIDTH, HEIGHT = 640, 480
 

@@ -17,9 +17,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from .calibration import Camera, camera_from_dict
-from .errors import InputError
-from .joints import joint_names
+from hjm_jax.data.calibration import Camera, camera_from_dict
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
 
 AXES = ("x", "y", "z")
 

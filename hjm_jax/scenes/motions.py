@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import AXES, atomic_output
-from .joints import joint_names
-from .render import BODY_POINTS
+from hjm_jax.data.files import AXES, atomic_output
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
+from hjm_jax.scenes.render import BODY_POINTS
 
 MAX_FLEXION = np.deg2rad(150.0)
 UP = np.array([0.0, 0.0, 1.0])

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from .calibration import Camera, as_camera, project_points, to_camera_frame
-from .errors import InputError
-from .joints import joint_names
+from hjm_jax.data.calibration import Camera, as_camera, project_points, to_camera_frame
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
 
 
 def _mean_std(abs_err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

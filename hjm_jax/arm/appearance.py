@@ -5,7 +5,7 @@ particles and views. Pixel coordinates follow OpenCV: the centre of pixel (i, j)
 
 Frames live on the device as packed RGBA words, (H, W) uint32 with R in the low byte: one
 gather fetches a pixel's three channels (gathering three separate bytes costs ten times
-more on a CPU). `pack_rgb` makes them; `hjm_jax.sequence` packs on the host while decoding.
+more on a CPU). `pack_rgb` makes them; `hjm_jax.data.sequence` packs on the host while decoding.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Bool, Float, UInt8, UInt32
+from jaxtyping import Array, Bool, Float, Int, UInt8, UInt32
 
 # Histogram values live in [0, 256): channel value c falls in bin floor(c * bins / 256).
 _RANGE = 256.0
@@ -193,12 +193,16 @@ def soft_histogram(
     return _normalise(hist.reshape(-1))
 
 
-def bhattacharyya(p: Float[Array, " cells"], q: Float[Array, " cells"]) -> Float[Array, ""]:
-    """Bhattacharyya coefficient sum_b sqrt(p_b q_b): 1 for identical histograms, 0 disjoint."""
+def bhattacharyya(
+    p: Float[Array, "... cells"], q: Float[Array, "... cells"]
+) -> Float[Array, "..."]:
+    """Bhattacharyya coefficient sum_b sqrt(p_b q_b) over the last axis: 1 for identical
+    histograms, 0 for disjoint ones."""
     # sqrt has an infinite derivative at 0; empty cells contribute nothing either way.
     pq = p * q
     safe = pq > 0
-    return jnp.clip(jnp.sum(jnp.where(safe, jnp.sqrt(jnp.where(safe, pq, 1.0)), 0.0)), 0.0, 1.0)
+    terms = jnp.where(safe, jnp.sqrt(jnp.where(safe, pq, 1.0)), 0.0)
+    return jnp.clip(jnp.sum(terms, axis=-1), 0.0, 1.0)
 
 
 def region_histogram(
@@ -223,3 +227,85 @@ def region_histogram(
     if kind == "soft":
         return soft_histogram(colours, weights, bins, bandwidth)
     return hard_histogram(colours, weights, bins)
+
+
+def region_histograms(
+    frames: UInt32[Array, "views height width"],
+    sizes: Float[Array, "views 2"],
+    views: Int[Array, " regions"],
+    xs: Float[Array, "regions samples"],
+    ys: Float[Array, "regions samples"],
+    weights: Float[Array, "regions samples"],
+    *,
+    bins: int,
+    kind: str = "hard",
+    bandwidth: float = 0.5,
+    interpolation: str = "bilinear",
+) -> Float[Array, "regions cells"]:
+    """Histograms of many regions at once, region r sampled in view `views[r]`.
+
+    The same numbers as `region_histogram` region by region, in one gather and one
+    scatter-add for all of them: a joint's likelihood terms over every view are one call,
+    which keeps the compiled program small. Regions with fewer samples are padded with
+    zero-weight samples, which change no histogram.
+    """
+    num_regions, num_samples = xs.shape
+    size = sizes[views][:, None, :]  # (R, 1, 2): each region's own view size
+    w, h = size[..., 0], size[..., 1]
+    inside = (xs >= 0.0) & (ys >= 0.0) & (xs <= w - 1.0) & (ys <= h - 1.0)
+    weights = jnp.where(inside, weights, 0.0)
+    height, width = frames.shape[1], frames.shape[2]
+    flat = frames.reshape(-1)
+    base = (views * (height * width))[:, None]
+    num_cells = bins**3
+    offsets = (jnp.arange(num_regions, dtype=jnp.int32) * num_cells)[:, None]
+    if kind == "hard" and interpolation == "nearest":
+        col = jnp.round(jnp.clip(xs, 0.0, w - 1.0)).astype(jnp.int32)
+        row = jnp.round(jnp.clip(ys, 0.0, h - 1.0)).astype(jnp.int32)
+        words = flat.at[base + row * width + col].get(mode="promise_in_bounds")
+        cells = word_bins(words.reshape(-1), bins).reshape(words.shape) + offsets
+        return _scatter_histograms(cells, weights, num_regions, num_cells)
+    colours = _sample_regions(flat, base, width, w, h, xs, ys, interpolation)
+    if kind == "hard":
+        cells = bin_index(colours.reshape(-1, 3), bins).reshape(xs.shape) + offsets
+        return _scatter_histograms(cells, weights, num_regions, num_cells)
+    shares = [
+        soft_assignment(colours[..., c].reshape(-1), bins, bandwidth).reshape(
+            num_regions, num_samples, bins
+        )
+        for c in range(3)
+    ]
+    hist = jnp.einsum(
+        "rs,rsi,rsj,rsk->rijk", weights, *shares, precision=lax.Precision.HIGHEST
+    ).reshape(num_regions, num_cells)
+    return _normalise_rows(hist)
+
+
+def _scatter_histograms(cells, weights, num_regions, num_cells):
+    hist = jnp.zeros(num_regions * num_cells, weights.dtype)
+    hist = hist.at[cells.reshape(-1)].add(weights.reshape(-1), mode="promise_in_bounds")
+    return _normalise_rows(hist.reshape(num_regions, num_cells))
+
+
+def _normalise_rows(hist: Float[Array, "regions cells"]) -> Float[Array, "regions cells"]:
+    total = jnp.sum(hist, axis=-1, keepdims=True)
+    return hist / jnp.where(total > 0, total, 1.0)
+
+
+def _sample_regions(flat, base, width, w, h, xs, ys, interpolation):
+    """Colours (R, S, 3) at sub-pixel positions, as `sample_image` per region."""
+    x = jnp.clip(xs, 0.0, w - 1.0)
+    y = jnp.clip(ys, 0.0, h - 1.0)
+    if interpolation == "nearest":
+        col, row = jnp.round(x).astype(jnp.int32), jnp.round(y).astype(jnp.int32)
+        return unpack_rgb(flat[base + row * width + col])
+    x0f, y0f = jnp.floor(x), jnp.floor(y)
+    fx, fy = (x - x0f)[..., None], (y - y0f)[..., None]
+    x0, y0 = x0f.astype(jnp.int32), y0f.astype(jnp.int32)
+    x1 = jnp.minimum(x0 + 1, (w - 1.0).astype(jnp.int32))
+    y1 = jnp.minimum(y0 + 1, (h - 1.0).astype(jnp.int32))
+    idx = jnp.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1])
+    c = unpack_rgb(flat[base[None] + idx])
+    top = c[0] * (1.0 - fx) + c[1] * fx
+    bottom = c[2] * (1.0 - fx) + c[3] * fx
+    return top * (1.0 - fy) + bottom * fy

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import InputError
+from hjm_jax.errors import InputError
 
 
 class ProcessGroup(NamedTuple):

@@ -9,49 +9,68 @@ linear-Gaussian toy in the tests is another, run through the same filters.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from .resampling import RESAMPLERS
+from hjm_jax.filters.resampling import RESAMPLERS
+from hjm_jax.settings import Recovery
 
 # Log-likelihoods are clipped to +-this, and NaN is read as the lowest value, so one broken
 # particle (or a whole frame of them) can never turn the weights into NaN.
 LOG_LIKELIHOOD_BOUND = 1e6
 
 
-class ChainModel(NamedTuple):
+class Scored(NamedTuple):
+    """A model's score of particles: log-likelihoods and, for diagnostics and the lost test,
+    the similarity behind them (for the arm, the weighted mean Bhattacharyya coefficient of
+    the factor's similarity terms)."""
+
+    log_likelihood: Float[Array, " particles"]
+    similarity: Float[Array, " particles"]
+
+
+class ChainModel(Protocol):
     """Dynamics and likelihood of a chain of K tracked joints (D-dimensional states).
 
-    Attributes:
-        parents: static parent index of each tracked joint, -1 for a chain root.
-        init_dynamics: (K, D) initial estimates -> dynamics state.
-        update_dynamics: (dynamics, (K, D) estimates, (K,) lost flags) -> dynamics, after
-            each frame.
-        propose: (key, j, x_prev (P, D), parent_prev, parent_now, dynamics, spread) -> (P, D)
-            particles of joint j; parent_prev/parent_now are (P, D) positions of each
-            particle's parent at the previous and this frame, or None for a chain root;
-            `spread` (>= 1) widens the proposal's noise while the joint is lost.
-        log_likelihood: (j, x (P, D), parent_now, dynamics, obs) -> (P,), joint j's factor
-            given its parent, eqs. (4)-(6).
-        joint_log_likelihood: ((P, K, D) whole-chain particles, dynamics, obs) -> (P,).
-        estimate: (j, weighted mean (D,), parent estimate (D,) or None) -> (D,), eq. (10).
-        lost_below: per joint, a best log-likelihood below this flags the joint lost (HJM).
-        joint_lost_below: the same for the whole chain's likelihood (naive).
+    Tracked joints are listed top-down; `parents[j]` is joint j's parent, -1 for a chain root.
+    Arrays: `x` (P, D) particles of one joint; `parent_prev`, `parent_now` (P, D) positions of
+    each particle's parent at the previous and this frame (None for a chain root); `current`
+    (K, D) this frame's estimates of the joints above j and the previous frame's of the rest.
     """
 
     parents: tuple[int, ...]
-    init_dynamics: Callable[..., Any]
-    update_dynamics: Callable[..., Any]
-    propose: Callable[..., Array]
-    log_likelihood: Callable[..., Array]
-    joint_log_likelihood: Callable[..., Array]
-    estimate: Callable[..., Array]
-    lost_below: tuple[float, ...]
-    joint_lost_below: float
+    lost_similarity: Float[Array, ""]  # a best similarity below this flags the joint lost
+
+    def init_dynamics(self, estimates: Float[Array, "joints dim"]) -> Any:
+        """Dynamics state at frame 0."""
+
+    def update_dynamics(self, dynamics: Any, estimates: Array, lost: Array) -> Any:
+        """Dynamics state after a frame, from its estimates (K, D) and lost flags (K,)."""
+
+    def predict(
+        self, j: int, x, parent_prev, parent_now, dynamics
+    ) -> Float[Array, "particles dim"]:
+        """Deterministic part of joint j's proposal: where each particle is expected to be."""
+
+    def perturb(self, key: PRNGKeyArray, j: int, x, parent_now, spread) -> Array:
+        """Random part of the proposal: noise scaled by `spread` (>= 1 widens it), then any
+        constraint (the bone-length sphere). Annealed layers perturb again with less."""
+
+    def score(self, j: int, x, current, dynamics, obs) -> Scored:
+        """Joint j's factor given its parent, eqs. (4)-(6)."""
+
+    def score_chain(self, x: Float[Array, "particles joints dim"], dynamics, obs) -> Scored:
+        """The whole chain's likelihood, for the naive filter."""
+
+    def estimate(self, j: int, mean: Float[Array, " dim"], parent_estimate) -> Array:
+        """Joint j's estimate from its weighted mean, eq. (10)."""
+
+    def refine(self, j: int, estimate, current, dynamics, obs) -> Array:
+        """A step after the estimate that sees the frame (identity when off)."""
 
 
 class FilterState(NamedTuple):
@@ -67,17 +86,6 @@ class FilterState(NamedTuple):
     dynamics: Any
     spread: Float[Array, " joints"]
     lost_run: Int[Array, " joints"]
-
-
-class Recovery(NamedTuple):
-    """Track-loss recovery: after `after` lost frames in a row the proposal noise grows by
-    `growth` per frame, up to `max_spread` times normal; once the joint is found again it
-    shrinks by `decay` per frame back to normal."""
-
-    after: int = 3
-    growth: float = 1.5
-    max_spread: float = 6.0
-    decay: float = 0.7
 
 
 def initial_state(particles, log_weights, estimates, dynamics) -> FilterState:
@@ -107,12 +115,13 @@ class StepInfo(NamedTuple):
 
     Per tracked joint (the naive filter's one particle set reports the same numbers for all):
     effective sample size, log evidence log p(z_t | z_<t) of the joint's factor, the best
-    particle's log-likelihood, and whether the joint is flagged lost.
+    particle's log-likelihood and similarity, and whether the joint is flagged lost.
     """
 
     ess: Float[Array, " joints"]
     log_evidence: Float[Array, " joints"]
     max_log_likelihood: Float[Array, " joints"]
+    similarity: Float[Array, " joints"]
     lost: Bool[Array, " joints"]
 
 
@@ -121,6 +130,14 @@ class Filter(NamedTuple):
 
     init: Callable[[PRNGKeyArray, Array], FilterState]
     step: Callable[[PRNGKeyArray, FilterState, Any], tuple[FilterState, StepInfo]]
+
+
+def best_of(scored: Scored, lost_similarity) -> tuple[Array, Array, Array]:
+    """(safe log-likelihoods, the best particle's (log-likelihood, similarity), lost flag)."""
+    ll = safe_log_likelihood(scored.log_likelihood)
+    best = jnp.argmax(ll)
+    similarity = scored.similarity[best]
+    return ll, (ll[best], similarity), similarity < lost_similarity
 
 
 def safe_log_likelihood(ll: Float[Array, " particles"]) -> Float[Array, " particles"]:

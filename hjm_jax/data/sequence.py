@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._cv import cv2
-from .calibration import Camera, as_camera
-from .errors import InputError
-from .io import load_camera, load_init, natural_key, pose_from_init, read_joint_csv
+from hjm_jax.data.calibration import Camera, as_camera
+from hjm_jax.data.files import load_camera, load_init, natural_key, pose_from_init, read_joint_csv
+from hjm_jax.data.opencv import cv2
+from hjm_jax.errors import InputError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 VIDEO_NAMES = ("video.mp4", "video.avi", "video.mov", "video.mkv", "video.webm")
@@ -193,7 +193,9 @@ class Sequence:
     arm: str = "right"
     name: str = "sequence"
     path: Path | None = None
-    _checked: bool = field(default=False, repr=False)
+    # Each view's weight in the likelihood (None: all 1); per sequence, so sequences with
+    # different weights share one compiled program.
+    view_weights: np.ndarray | None = None
 
     def __post_init__(self):
         if self.arm not in ("right", "left"):
@@ -224,6 +226,12 @@ class Sequence:
                     f"{self.name}: truth has {truth.shape[0]} frames but the video has {counts[0]}"
                 )
             self.truth = truth
+        if self.view_weights is None:
+            self.view_weights = np.ones(len(self.views))
+        weights = np.asarray(self.view_weights, np.float64)
+        if weights.shape != (len(self.views),) or not np.all(np.isfinite(weights) & (weights >= 0)):
+            raise InputError(f"{self.name}: view_weights must be one number >= 0 per view")
+        self.view_weights = weights
 
     @classmethod
     def from_arrays(

@@ -11,8 +11,8 @@ import warnings
 from collections.abc import Sequence as Seq
 from pathlib import Path
 
-from .errors import InputError
-from .io import writable
+from hjm_jax.data.files import writable
+from hjm_jax.errors import InputError
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -57,7 +57,7 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from hjm_jax import __version__
 
     parser = _Parser(
         prog="hjm", description="3D arm tracking with the Hierarchy Joint Model filter"
@@ -165,8 +165,8 @@ class _Progress:
 
 
 def cmd_track(args) -> int:
-    from .options import check_options
-    from .sequence import load_sequence
+    from hjm_jax.data.sequence import load_sequence
+    from hjm_jax.tracking.options import check_options, resolve
 
     seq_dir = Path(args.seq)
     inputs = sequence_inputs(seq_dir)
@@ -174,25 +174,16 @@ def cmd_track(args) -> int:
     overlay = output_file(args.overlay, "--overlay", inputs) if args.overlay else None
     info = output_file(args.info, "--info", inputs) if args.info else None
     _distinct({"--out": out, "--overlay": overlay, "--info": info})
-    check_options(args.particles, args.method, args.root, args.seed)
+    check_options(args.particles, args.method, args.root, args.seed)  # before reading frames
     seq = load_sequence(seq_dir, arm=args.arm)
+    options = resolve(args.particles, args.method, args.root, args.seed, views=seq.num_views)
 
-    from .evaluation import evaluate, format_table
-    from .options import check_memory
-    from .settings import Settings
-    from .tracking import track
+    from hjm_jax.data.evaluation import evaluate, format_table
+    from hjm_jax.tracking.api import track_with
 
-    check_memory(args.particles, args.method, args.root, Settings(), seq.num_views)
     progress = _Progress(seq.num_frames, sys.stderr.isatty())
     try:
-        result = track(
-            seq,
-            particles=args.particles,
-            method=args.method,
-            root=args.root,
-            seed=args.seed,
-            progress=progress,
-        )
+        result = track_with(seq, options, progress)
     except KeyboardInterrupt:
         progress.close()
         print(
@@ -205,7 +196,7 @@ def cmd_track(args) -> int:
     if info is not None:
         result.save_info(info)
     if overlay is not None:
-        from .overlay import write_overlay
+        from hjm_jax.app.overlay import write_overlay
 
         write_overlay(overlay, seq, result)
     ms = 1000.0 * result.timing["filter_s"] / max(seq.num_frames - 1, 1)
@@ -219,8 +210,8 @@ def cmd_track(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .evaluation import evaluate, format_table
-    from .io import load_camera, read_joint_csv
+    from hjm_jax.data.evaluation import evaluate, format_table
+    from hjm_jax.data.files import load_camera, read_joint_csv
 
     track = read_joint_csv(args.track, args.arm)
     truth = read_joint_csv(args.truth, args.arm)
@@ -238,7 +229,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .motions import BUILT_IN, built_in, read_motion
+    from hjm_jax.scenes.motions import BUILT_IN, built_in, read_motion
 
     if args.list:
         for name, (_, what) in BUILT_IN.items():
@@ -248,7 +239,7 @@ def cmd_synth(args) -> int:
         raise InputError("synth: give a MOTION (a built-in name, see --list, or a motion file)")
     if not args.out:
         raise InputError("--out: the sequence folder to write is required")
-    from .synth import load_background, prepare_output_folder, synthesise
+    from hjm_jax.scenes.synth import load_background, prepare_output_folder, synthesise
 
     out = Path(args.out)
     prepare_output_folder(out)
@@ -272,8 +263,8 @@ def cmd_synth(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from .batch import run_batch
-    from .distributed import process_group
+    from hjm_jax.app.batch import run_batch
+    from hjm_jax.app.distributed import process_group
 
     group = process_group(args.coordinator, args.num_processes, args.process_id, args.distributed)
     return run_batch(
@@ -291,7 +282,7 @@ def cmd_batch(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run
+    from hjm_jax.app.demo import run
 
     run(args.out)
     return 0

@@ -1,8 +1,8 @@
 """The pinhole camera with OpenCV distortion and skew, for one point, in JAX.
 
 `project` takes one 3D point; callers `vmap` it over particles (and views). A camera is any
-pytree with the fields of `hjm_jax.calibration.Camera` holding arrays; the formula itself is
-`hjm_jax.calibration.project_points`, shared with the NumPy side.
+pytree with the fields of `hjm_jax.data.calibration.Camera` holding arrays; the formula itself is
+`hjm_jax.data.calibration.project_points`, shared with the NumPy side.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .calibration import Camera, project_points
+from hjm_jax.data.calibration import Camera, project_points
 
 
 def to_device(camera: Camera) -> Camera:

@@ -8,20 +8,20 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .base import (
+from hjm_jax.filters.base import (
     ChainModel,
     Filter,
     FilterState,
-    Recovery,
     StepInfo,
+    best_of,
     initial_state,
     resample_particles,
     reweight,
-    safe_log_likelihood,
     trusted_weights,
     update_spread,
     weighted_mean,
 )
+from hjm_jax.settings import Recovery
 
 
 def make_hjm_filter(
@@ -35,8 +35,8 @@ def make_hjm_filter(
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
     The joints are unrolled at trace time, top-down; each frame they are resampled,
-    propagated, weighted and estimated one after another, so a child sees its parent's
-    estimate of the same frame (eq. 3).
+    propagated, weighted, estimated and refined one after another, so a child sees its
+    parent's estimate of the same frame (eq. 3).
     """
     parents = model.parents
     num_joints = len(parents)
@@ -54,8 +54,10 @@ def make_hjm_filter(
 
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
-        particles, log_weights, estimates = [], [], []
-        ess, log_evidence, best, lost = [], [], [], []
+        # This frame's estimates above joint j, the previous frame's from j on.
+        current = state.estimates
+        particles, log_weights = [], []
+        ess, log_evidence, best_ll, best_sim, lost = [], [], [], [], []
         for j, parent in enumerate(parents):
             resample_key, propose_key = jax.random.split(keys[j])
             x, base = resample_particles(
@@ -67,43 +69,41 @@ def make_hjm_filter(
             )
             if parent >= 0:
                 parent_prev = jnp.broadcast_to(state.estimates[parent], x.shape)
-                parent_now = jnp.broadcast_to(estimates[parent], x.shape)
+                parent_now = jnp.broadcast_to(current[parent], x.shape)
             else:
                 parent_prev = parent_now = None
-            x = model.propose(
-                propose_key, j, x, parent_prev, parent_now, state.dynamics, state.spread[j]
-            )
-            ll = safe_log_likelihood(model.log_likelihood(j, x, parent_now, state.dynamics, obs))
-            best_j = jnp.max(ll)
-            lost_j = best_j < model.lost_below[j]
+            x = model.predict(j, x, parent_prev, parent_now, state.dynamics)
+            x = model.perturb(propose_key, j, x, parent_now, state.spread[j])
+            scored = model.score(j, x, current, state.dynamics, obs)
+            ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
             logw, log_ev, ess_j = reweight(base, ll)
             logw = trusted_weights(lost_j, base, logw)
             est = model.estimate(
-                j, weighted_mean(logw, x), estimates[parent] if parent >= 0 else None
+                j, weighted_mean(logw, x), current[parent] if parent >= 0 else None
             )
-            particles.append(x)
-            log_weights.append(logw)
-            estimates.append(est)
-            ess.append(ess_j)
-            log_evidence.append(log_ev)
-            best.append(best_j)
-            lost.append(lost_j)
-        estimates = jnp.stack(estimates)
-        best = jnp.stack(best)
+            est = model.refine(j, est, current, state.dynamics, obs)
+            current = current.at[j].set(est)
+            for out, value in zip(
+                (particles, log_weights, ess, log_evidence, best_ll, best_sim, lost),
+                (x, logw, ess_j, log_ev, top_ll, top_sim, lost_j),
+                strict=True,
+            ):
+                out.append(value)
         lost = jnp.stack(lost)
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=jnp.stack(particles),
             log_weights=jnp.stack(log_weights),
-            estimates=estimates,
-            dynamics=model.update_dynamics(state.dynamics, estimates, lost),
+            estimates=current,
+            dynamics=model.update_dynamics(state.dynamics, current, lost),
             spread=spread,
             lost_run=lost_run,
         )
         info = StepInfo(
             ess=jnp.stack(ess),
             log_evidence=jnp.stack(log_evidence),
-            max_log_likelihood=best,
+            max_log_likelihood=jnp.stack(best_ll),
+            similarity=jnp.stack(best_sim),
             lost=lost,
         )
         return new_state, info

@@ -2,7 +2,7 @@
 
 NumPy only: this module is imported before JAX, so the command line can refuse a bad
 calibration at once. `project_points` is the projection formula, written once for any array
-module: NumPy here and in the renderer, `jax.numpy` in `hjm_jax.camera.project`.
+module: NumPy here and in the renderer, `jax.numpy` in `hjm_jax.arm.projection.project`.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import InputError
+from hjm_jax.errors import InputError
 
 
 class Camera(NamedTuple):

@@ -4,15 +4,16 @@ answers bad input before JAX is imported)."""
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import InputError
-from .settings import Settings
+from hjm_jax.errors import InputError
+from hjm_jax.joints import ROOTS, Chain, chain
+from hjm_jax.settings import Settings
 
 METHODS = ("hjm", "naive")
-ROOTS = ("tracked", "fixed")
+DEFAULT_CHUNK = 64
 MAX_NAIVE_PARTICLES = 10**6
 
 
@@ -24,7 +25,7 @@ def check_positive_whole(name: str, value: Any) -> int:
 
 
 def num_tracked(root: str) -> int:
-    return 3 if root == "tracked" else 2
+    return len(chain(root).tracked)
 
 
 def check_options(particles: Any, method: str, root: str, seed: Any = 0) -> int:
@@ -78,3 +79,38 @@ def check_memory(particles: int, method: str, root: str, settings: Settings, vie
             f"--particles: {particles} particles would need about {need / 2**30:.1f} GiB, "
             f"more than half of this machine's {have / 2**30:.1f} GiB"
         )
+
+
+class RunOptions(NamedTuple):
+    """Validated tracking options: what `track` and `track_batch` run with."""
+
+    particles: int
+    method: str
+    chain: Chain
+    seed: int
+    settings: Settings
+    chunk_size: int
+
+    @property
+    def root(self) -> str:
+        return self.chain.root
+
+
+def resolve(
+    particles: Any = 200,
+    method: str = "hjm",
+    root: str = "tracked",
+    seed: Any = 0,
+    settings: Settings | None = None,
+    chunk_size: Any = DEFAULT_CHUNK,
+    *,
+    views: int = 1,
+    at_once: int = 1,
+) -> RunOptions:
+    """Validate every tracking option once, at the API's edge (no JAX needed); the memory
+    of `at_once` sequences of `views` views in flight is checked too."""
+    settings = (settings if settings is not None else Settings()).validate()
+    particles = check_options(particles, method, root, seed)
+    check_positive_whole("chunk_size", chunk_size)
+    check_memory(particles * at_once, method, root, settings, views)
+    return RunOptions(particles, method, chain(root), int(seed), settings, int(chunk_size))

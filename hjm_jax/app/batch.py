@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import distributed
-from .distributed import ProcessGroup
-from .errors import InputError
-from .io import atomic_output, check_output_folder, natural_key
-from .joints import joint_names
-from .sequence import is_sequence_folder, load_sequence
+from hjm_jax.app import distributed
+from hjm_jax.app.distributed import ProcessGroup
+from hjm_jax.data.files import atomic_output, check_output_folder, natural_key
+from hjm_jax.data.sequence import is_sequence_folder, load_sequence
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
 
 
 def find_sequences(root: Path) -> list[Path]:
@@ -62,7 +62,7 @@ def run_batch(
     With several processes (`group`), each tracks its share and writes its own tracks;
     process 0 writes the summary of all of them.
     """
-    from .options import check_options
+    from hjm_jax.tracking.options import check_options
 
     check_options(particles, method, root, seed)
     check_output_folder(out)
@@ -113,8 +113,8 @@ def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, fail
             failed.append((name, str(e)))
             print(f"hjm: {e}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    from .evaluation import evaluate
-    from .tracking import track, track_batch
+    from hjm_jax.data.evaluation import evaluate
+    from hjm_jax.tracking.api import track, track_batch
 
     bar = None
     if progress:

@@ -1,0 +1,233 @@
+"""The arm model: the seed's dynamics and the table of likelihood terms as a `ChainModel`.
+
+Tracked joints are the shoulder, elbow and wrist with `root="tracked"`, or the elbow and wrist
+with the shoulder fixed at its initial position (`root="fixed"`, the seed's eq. 13). Every
+kernel is written for one particle and `vmap`ped here, at the model's boundary.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Float, PRNGKeyArray, UInt32
+
+from hjm_jax.arm import likelihood
+from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
+from hjm_jax.arm.kinematics import sphere_project
+from hjm_jax.data.calibration import Camera
+from hjm_jax.filters.base import Scored
+from hjm_jax.joints import ARM_PARENTS, Chain
+from hjm_jax.settings import Settings
+
+Frames = UInt32[Array, "views height width"]
+
+
+class Scene(NamedTuple):
+    """Per-sequence arrays the arm model reads (traced, so new sequences do not recompile).
+
+    Attributes:
+        cameras: the views, stacked (arrays with a leading view axis V).
+        references: (V, R, bins^3) reference histograms of the term table's reference regions.
+        bones: (2,) upper-arm and forearm lengths, mm.
+        shoulder: (3,) the initial shoulder, the fixed root of `root="fixed"`.
+        root_scale: (3, 3) square root of a tracked shoulder's proposal covariance.
+        view_weights: (V,) each view's weight in the likelihood.
+        likelihood_scale: the likelihood's inverse temperature (`Settings.likelihood_scale`).
+        lost_similarity: a joint is lost below this best similarity.
+    """
+
+    cameras: Camera
+    references: Float[Array, "views references cells"]
+    bones: Float[Array, " 2"]
+    shoulder: Float[Array, " 3"]
+    root_scale: Float[Array, "3 3"]
+    view_weights: Float[Array, " views"]
+    likelihood_scale: Float[Array, ""]
+    lost_similarity: Float[Array, ""]
+
+
+def make_scene(
+    settings: Settings,
+    chain: Chain,
+    frame0: Frames,
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    view_weights: Float[Array, " views"],
+    traced: dict[str, Array],
+) -> Scene:
+    """The scene of a sequence: references from frame 0 and its given pose, bone lengths,
+    the proposal shape, and the traced settings."""
+    table = likelihood.term_table(settings, chain)
+    return Scene(
+        cameras=cameras,
+        references=likelihood.reference_histograms(settings, table, frame0, cameras, pose),
+        bones=jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1),
+        shoulder=pose[0],
+        root_scale=root_scale_tril(settings, cameras.R[0]),
+        view_weights=view_weights,
+        likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
+        lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
+    )
+
+
+def root_scale_tril(
+    settings: Settings, camera_rotation: Float[Array, "3 3"]
+) -> Float[Array, "3 3"]:
+    """Square root of the shoulder proposal: wide across the first view, narrow along it."""
+    std = jnp.sqrt(
+        jnp.array(
+            [settings.root_sigma_across, settings.root_sigma_across, settings.root_sigma_along],
+            jnp.float32,
+        )
+    )
+    # Covariance R^T diag(s^2) R; R^T diag(s) is a square root of it (lower-triangularity is
+    # not needed by `perturb`).
+    return camera_rotation.T * std[None, :]
+
+
+class ArmModel:
+    """The arm as a `ChainModel` over `chain`'s tracked joints, reading `scene`.
+
+    Built inside the jitted programs: `settings` and `chain` are static, `scene` is traced.
+    """
+
+    def __init__(self, scene: Scene, settings: Settings, chain: Chain):
+        self.scene, self.settings, self.chain = scene, settings, chain
+        self.parents = chain.parents
+        self.lost_similarity = scene.lost_similarity
+        self.table = likelihood.term_table(settings, chain)
+        self.step_tril = jnp.diag(jnp.sqrt(jnp.asarray(settings.sigma, jnp.float32)))
+        num_views = scene.references.shape[0]
+        self.depth_gain = settings.depth_velocity_gain if num_views == 1 else 1.0
+
+    # Dynamics.
+
+    def init_dynamics(self, estimates: Float[Array, "joints 3"]) -> VelocityState:
+        return init_velocity(estimates, self.settings.ar_history)
+
+    def update_dynamics(self, dynamics: VelocityState, estimates, lost) -> VelocityState:
+        s = self.settings
+        new = update_velocity(
+            dynamics,
+            estimates,
+            self.parents,
+            model=s.velocity,
+            ridge=s.ar_ridge,
+            max_root=s.ar_max_root,
+            max_speed=s.max_speed,
+        )
+        # A lost joint holds still: no velocity is predicted for it, and its lost frames'
+        # motion (not observed) stays out of the history the velocity model is fitted on.
+        return new._replace(
+            history=jnp.where(lost[None, :, None], dynamics.history, new.history),
+            mean=jnp.where(lost[:, None], 0.0, new.mean),
+        )
+
+    def _relative_mean(self, dynamics: VelocityState, j: int) -> Float[Array, " 3"]:
+        """Joint j's predicted velocity relative to its parent (depth damped in one view)."""
+        mean = dynamics.mean[j]
+        axis = self.scene.cameras.R[0, 2]
+        return mean - (1.0 - self.depth_gain) * (mean @ axis) * axis
+
+    def predict(self, j, x, parent_prev, parent_now, dynamics):
+        """Eq. (8)'s drift: the joint's own relative velocity, plus its parent's motion."""
+        mean = self._relative_mean(dynamics, j)
+        if parent_now is None:  # a chain root, or the elbow below a fixed shoulder
+            return x + mean
+        return x + (parent_now - parent_prev + mean)
+
+    def perturb(self, key: PRNGKeyArray, j, x, parent_now, spread):
+        """Eq. (8)'s noise, then eq. (9): back onto the bone-length sphere (not the root)."""
+        arm_joint = self.chain.tracked[j]
+        tril = self.scene.root_scale if arm_joint == 0 else self.step_tril
+        x = x + jax.random.normal(key, x.shape, x.dtype) @ (spread * tril).T
+        if arm_joint == 0:
+            return x
+        if parent_now is None:
+            parent_now = jnp.broadcast_to(self.scene.shoulder, x.shape)
+        radius = self.scene.bones[arm_joint - 1]
+        return jax.vmap(sphere_project, in_axes=(0, 0, None))(x, parent_now, radius)
+
+    # Likelihood.
+
+    def _arm_pose(self, tracked: Float[Array, "joints 3"]) -> Float[Array, "3 3"]:
+        if self.chain.root_tracked:
+            return tracked
+        return jnp.concatenate([self.scene.shoulder[None], tracked], axis=0)
+
+    def _pose_for(self, arm_joint, point, current, dynamics, reach):
+        """The arm pose that scores `point` as `arm_joint`: joints above it at this frame's
+        estimates, joints below it (down to `reach`) carried with it by their predicted
+        relative motion, on their spheres."""
+        rows = list(self._arm_pose(current))
+        rows[arm_joint] = point
+        for child in range(arm_joint + 1, reach + 1):
+            parent = ARM_PARENTS[child]
+            c, p = self.chain.index(child), self.chain.index(parent)
+            moved = dynamics.previous[c] + (rows[parent] - dynamics.previous[p]) + dynamics.mean[c]
+            rows[child] = sphere_project(moved, rows[parent], self.scene.bones[child - 1])
+        return jnp.stack(rows)
+
+    def _scores(self, which, pose, obs, kind=None):
+        s = self.scene
+        return likelihood.term_scores(
+            self.settings,
+            self.table,
+            which,
+            obs,
+            s.cameras,
+            s.references,
+            s.view_weights,
+            pose,
+            kind,
+        )
+
+    def _fold(self, which, scores) -> Scored:
+        terms = tuple(self.table.terms[i] for i in which)
+        ll, sim = likelihood.fold(
+            terms, scores, self.scene.view_weights, self.scene.likelihood_scale
+        )
+        return Scored(ll, sim)
+
+    def score(self, j, x, current, dynamics, obs) -> Scored:
+        arm_joint = self.chain.tracked[j]
+        which = self.table.of_factor(arm_joint)
+        reach = max(max(self.table.terms[i].joints) for i in which)
+
+        def one(point):
+            return self._scores(
+                which, self._pose_for(arm_joint, point, current, dynamics, reach), obs
+            )
+
+        return self._fold(which, jax.vmap(one)(x))
+
+    def score_chain(self, x, dynamics, obs) -> Scored:
+        which = tuple(range(len(self.table.terms)))
+        one = lambda pose: self._scores(which, self._arm_pose(pose), obs)  # noqa: E731
+        if x.shape[0] <= self.settings.block_size:
+            scores = jax.vmap(one)(x)
+        else:  # bound the memory of N^K particles' samples and histograms
+            scores = lax.map(one, x, batch_size=self.settings.block_size)
+        return self._fold(which, scores)
+
+    def log_likelihood_of_pose(self, pose, obs, kind: str | None = None):
+        """The whole arm's (log-likelihood, similarity) at one (3, 3) pose: for diagnostics
+        and gradients (`kind="soft"` differentiates through the soft histogram)."""
+        which = tuple(range(len(self.table.terms)))
+        return self._fold(which, self._scores(which, pose, obs, kind))
+
+    # Estimates.
+
+    def estimate(self, j, mean, parent_estimate):
+        arm_joint = self.chain.tracked[j]
+        if arm_joint == 0 or not self.settings.project_estimate:
+            return mean
+        centre = self.scene.shoulder if parent_estimate is None else parent_estimate
+        return sphere_project(mean, centre, self.scene.bones[arm_joint - 1])
+
+    def refine(self, j, estimate, current, dynamics, obs):
+        del j, current, dynamics, obs  # no refinement step yet: the estimate stands
+        return estimate

@@ -1,0 +1,290 @@
+"""The host side of tracking: frames read into reused buffers, placed on the devices, fed to
+the jitted programs chunk by chunk, results collected into Tracks; several such streams at
+once on host threads.
+
+The frame loop is one `lax.scan` per chunk of `chunk_size` frames; the last chunk is padded
+(and masked), so neither the video's length nor the chunking changes what is compiled or
+what comes out. The key of frame t is `fold_in(key, t)`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjm_jax.arm import projection
+from hjm_jax.data import opencv
+from hjm_jax.data.sequence import Sequence, aligned_empty
+from hjm_jax.data.track import Track
+from hjm_jax.tracking import programs
+from hjm_jax.tracking.options import RunOptions
+
+
+class Stopped(Exception):
+    """A stream stopped early because another one failed or was interrupted."""
+
+
+class _OneDevice:
+    """One sequence through the single-sequence programs; results gain a batch axis of 1."""
+
+    def start(self, frame0, cameras, poses, weights, traced, key, static):
+        scene, state = programs.start_jit(
+            jax.device_put(frame0[0, 0]), cameras[0], poses[0], weights[0], traced, static=static
+        )
+        return scene, state, key
+
+    def run(self, key, state, frames, ts, valid, scene, static):
+        state, out = programs.run_chunk_jit(
+            key, state, jax.device_put(frames[0]), ts[0], valid[0], scene, static=static
+        )
+        return state, jax.tree.map(lambda a: a[None], out)
+
+
+class _Sharded:
+    """One sequence per local device: the batch axis on a device mesh."""
+
+    def __init__(self):
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        self.sharding = NamedSharding(programs.mesh(), PartitionSpec("batch"))
+
+    def place(self, x):
+        return jax.device_put(x, self.sharding)
+
+    def start(self, frame0, cameras, poses, weights, traced, key, static):
+        # Each sequence starts through the single-sequence program (references, initial
+        # state), so its scene is bit-identical to tracking it alone; the chunks are mapped.
+        starts = [
+            programs.start_jit(
+                jax.device_put(frame0[b, 0]),
+                cameras[b],
+                poses[b],
+                weights[b],
+                traced,
+                static=static,
+            )
+            for b in range(len(cameras))
+        ]
+        scene, state = jax.tree.map(lambda *a: self.place(jnp.stack(a)), *starts)
+        return scene, state, self.place(jnp.stack([key] * len(cameras)))
+
+    def run(self, key, state, frames, ts, valid, scene, static):
+        return programs.run_chunk_sharded(
+            key,
+            state,
+            self.place(frames),
+            self.place(ts),
+            self.place(valid),
+            scene,
+            static=static,
+        )
+
+
+def drive(
+    seqs: list[Sequence | None],
+    options: RunOptions,
+    progress: Callable[[int], None] | None = None,
+    *,
+    sharded: bool = False,
+    stop: threading.Event | None = None,
+) -> list[Track]:
+    """Track sequences (None = an empty padding entry) chunk by chunk.
+
+    Unsharded, `seqs` holds one sequence and the single-sequence programs run; sharded,
+    every array gains a leading batch axis, one sequence per local device.
+    """
+    real = [s for s in seqs if s is not None]
+    lead = real[0]
+    num, views, (height, width) = len(seqs), lead.num_views, lead.padded_shape
+    chunk = options.chunk_size
+    static = programs.Static(
+        options.settings.static(), options.method, options.chain, options.particles
+    )
+    traced = options.settings.traced()
+    devices = _Sharded() if sharded else _OneDevice()
+    readers = [s.reader() if s is not None else None for s in seqs]
+    timing = {"decode_s": 0.0, "filter_s": 0.0}
+
+    # Chunk buffers are reused in turn: fresh ones cost a page fault per 4 KiB (measured
+    # 0.36 ms a 640x480 frame, more than converting it). A buffer is refilled only after
+    # the chunk that read it has been collected, two chunks later.
+    ring = itertools.cycle(
+        [aligned_empty((num, chunk, views, height, width), np.uint32) for _ in range(2)]
+    )
+
+    def read(buf):
+        """(counts per entry, `buf` (num, n, V, H, W)) filled with the next n frames."""
+        t0 = time.perf_counter()
+        counts = []
+        with opencv.single_threaded():
+            for b, r in enumerate(readers):
+                if r is None:
+                    buf[b] = 0
+                    counts.append(0)
+                else:
+                    counts.append(r.read(buf[b]))
+        timing["decode_s"] += time.perf_counter() - t0
+        return np.array(counts), buf
+
+    _, frame0 = read(aligned_empty((num, 1, views, height, width), np.uint32))
+    for b, s in enumerate(seqs):
+        if s is None:
+            frame0[b] = frame0[0]  # padding entries run on a copy of a real one, masked out
+    filled = [s or lead for s in seqs]
+    cameras = [projection.stack(s.cameras) for s in filled]
+    poses = [jnp.asarray(s.init, jnp.float32) for s in filled]
+    weights = [jnp.asarray(s.view_weights, jnp.float32) for s in filled]
+    t0 = time.perf_counter()
+    scene, state, keys = devices.start(
+        frame0, cameras, poses, weights, traced, jax.random.PRNGKey(options.seed), static
+    )
+    jax.block_until_ready(state)
+    timing["filter_s"] += time.perf_counter() - t0
+    if progress:
+        progress(len(real))
+    lengths = np.array([s.num_frames if s is not None else 0 for s in seqs])
+    estimates, infos = [], []
+
+    def collect(pending):
+        n, out = pending
+        est, info = jax.device_get(out)
+        estimates.append(est)
+        infos.append(info)
+        if progress:
+            progress(n)
+
+    # Dispatch is asynchronous: the next chunk is decoded while this one computes, and a
+    # chunk's results are fetched only once the next one has been dispatched.
+    pending, done = None, 1
+    while done < lengths.max():
+        if stop is not None and stop.is_set():
+            raise Stopped
+        counts, frames = read(next(ring))
+        t0 = time.perf_counter()
+        ts = np.ascontiguousarray(
+            np.broadcast_to(np.arange(done, done + chunk, dtype=np.int32), (num, chunk))
+        )
+        valid = np.arange(chunk)[None, :] < counts[:, None]
+        state, out = devices.run(keys, state, frames, ts, valid, scene, static)
+        if pending is not None:
+            collect(pending)
+        pending = (int(counts.sum()), out)
+        timing["filter_s"] += time.perf_counter() - t0
+        done += chunk
+    if pending is not None:
+        t0 = time.perf_counter()
+        collect(pending)
+        timing["filter_s"] += time.perf_counter() - t0
+    return [
+        _track(
+            s, b, estimates, infos, options, {**timing, "frames": s.num_frames, "batch": len(real)}
+        )
+        for b, s in enumerate(seqs)
+        if s is not None
+    ]
+
+
+def _track(seq, b, estimates, infos, options: RunOptions, timing) -> Track:
+    """Entry b's Track: the chunks' estimates after the given pose, the info beside them."""
+    t, k = seq.num_frames, len(options.chain.tracked)
+    tracked = np.concatenate(
+        [np.asarray(seq.init)[None, list(options.chain.tracked)]] + [e[b] for e in estimates]
+    ).astype(np.float64)
+    joints = options.chain.full_pose(tracked, seq.init)[:t]
+    particles = options.particles if options.method == "hjm" else options.particles**k
+
+    def per_frame(name, frame0):
+        rows = [np.full((1, k), frame0)] + [np.asarray(getattr(i, name))[b] for i in infos]
+        return np.concatenate(rows, axis=0)[:t]
+
+    info = {
+        "joints": options.chain.names(seq.arm),
+        "ess": per_frame("ess", float(particles)),
+        "log_evidence": per_frame("log_evidence", 0.0),
+        "similarity": per_frame("similarity", 1.0),
+        "lost": per_frame("lost", False).astype(bool),
+    }
+    return Track(
+        joints,
+        info,
+        seq.arm,
+        options.method,
+        options.root,
+        options.particles,
+        options.seed,
+        timing,
+    )
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def run_streams(
+    seqs: list[Sequence],
+    options: RunOptions,
+    batch_size: int,
+    progress: Callable[[int], None] | None = None,
+) -> list[Track]:
+    """Track many sequences, `batch_size` at once over all local devices.
+
+    Sequences with the same number of views and padded frame size are grouped; a group is
+    cut into programs of one sequence per local device (padded with masked empty entries),
+    and `batch_size` / devices such programs (at most two per CPU core) run at once, each
+    driven from its own host thread. A failing stream stops the others at their next chunk
+    and its own error is raised.
+    """
+    width = jax.local_device_count()  # sequences per program: one per device
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(seqs):
+        groups.setdefault((s.num_views, s.padded_shape), []).append(i)
+    jobs = [m[i : i + width] for m in groups.values() for i in range(0, len(m), width)]
+    lock, stop = threading.Lock(), threading.Event()
+
+    def report(n: int) -> None:
+        with lock:
+            progress(n)
+
+    def run(part: list[int]) -> list[Track]:
+        batch = [seqs[i] for i in part] + [None] * (width - len(part))
+        try:
+            if stop.is_set():
+                raise Stopped
+            return drive(batch, options, progress and report, sharded=width > 1, stop=stop)
+        except BaseException:
+            stop.set()  # the other streams stop at their next chunk
+            raise
+
+    out: list[Track | None] = [None] * len(seqs)
+    # More than two host threads a core only contend (measured: batch 8 on 2 cores, 1.44x
+    # one by one with 8 threads, 1.49-1.53x with 2-4).
+    streams = min(-(-batch_size // width), 2 * usable_cores(), len(jobs))
+    with ThreadPoolExecutor(streams, thread_name_prefix="hjm-stream") as pool:
+        futures = [pool.submit(run, part) for part in jobs]
+        try:
+            for part, fut in zip(jobs, futures, strict=True):
+                for i, tr in zip(part, fut.result(), strict=True):
+                    out[i] = tr
+        except Stopped:
+            wait(futures)  # raise the error that stopped the others
+            errors = [e for e in map(_error, futures) if e and not isinstance(e, Stopped)]
+            raise errors[0] from None
+        except BaseException:  # Ctrl-C included: stop the streams before leaving
+            stop.set()
+            raise
+    return out
+
+
+def _error(future) -> BaseException | None:
+    return None if future.cancelled() else future.exception()

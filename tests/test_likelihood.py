@@ -1,0 +1,187 @@
+"""The likelihood as a table of terms: folds against term-by-term references, a toy term and a
+penalty added without touching the filters, traced settings that share one program, and the
+layers the core may import."""
+
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import count_compiles, rendered_sequence
+
+import hjm_jax as hjm
+from hjm_jax.arm import appearance, likelihood
+from hjm_jax.arm.model import ArmModel, make_scene
+from hjm_jax.arm.projection import stack
+from hjm_jax.joints import chain
+from hjm_jax.settings import ELBOW, SHOULDER, WRIST, Term
+
+# A toy term the filters know nothing about: a patch at the elbow, in the elbow's factor.
+ELBOW_PATCH = Term("elbow_patch", "patch", (ELBOW,), factors=(ELBOW,), weight=0.5)
+# A toy penalty: the forearm rectangle against the upper arm's reference.
+FOREARM_UNLIKE_UPPER = Term(
+    "unlike_upper",
+    "limb",
+    (ELBOW, WRIST),
+    factors=(WRIST,),
+    weight=0.3,
+    kind="penalty",
+    reference="upper_arm",
+)
+
+
+@pytest.fixture(scope="module")
+def frames_and_pose():
+    frames, cam, truth = rendered_sequence(3, seed=4)
+    return appearance.pack_rgb(jnp.asarray(frames)), stack([cam]), truth
+
+
+def _model(settings, frames, cams, pose, root="tracked"):
+    ch = chain(root)
+    pose = jnp.asarray(pose, jnp.float32)
+    scene = make_scene(settings, ch, frames[0][None], cams, pose, jnp.ones(1), settings.traced())
+    return ArmModel(scene, settings, ch)
+
+
+def _one_term(model, term, pose, obs, frame0, pose0):
+    """One term's score at one pose, through a table holding that term alone (reference)."""
+    by_name = {t.name: t for t in model.settings.terms}
+    ref = by_name[term.reference] if term.reference else term
+    table = likelihood.Table((term,), (ref,), (0,))
+    cams = model.scene.cameras
+    refs = likelihood.reference_histograms(model.settings, table, frame0, cams, pose0)
+    scores = likelihood.term_scores(model.settings, table, (0,), obs, cams, refs, jnp.ones(1), pose)
+    return float(scores[0])
+
+
+@pytest.mark.parametrize("root", ["tracked", "fixed"])
+def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
+    """Each factor's log-likelihood is -scale (sum_sim w (1 - s) + sum_pen w s) over exactly
+    the terms listing its joint, each term scored on its own (the reference); the chain's is
+    the same over every term with a tracked factor."""
+    frames, cams, truth = frames_and_pose
+    settings = hjm.Settings(terms=(*hjm.Settings().terms, ELBOW_PATCH, FOREARM_UNLIKE_UPPER))
+    settings = settings.validate()
+    model = _model(settings, frames, cams, truth[0], root)
+    frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
+    obs = frames[2][None]
+    rng = np.random.default_rng(0)
+    poses = truth[2][None] + rng.normal(0, 25, (6, 3, 3))
+    k = len(model.chain.tracked)
+    tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
+    chain_scored = model.score_chain(tracked, model.init_dynamics(tracked[0]), obs)
+    active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
+    assert [t.name for t in model.table.terms] == [t.name for t in active]
+    for p in range(6):
+        pose = poses[p].copy()
+        if root == "fixed":
+            pose[0] = truth[0][0]
+        pose = jnp.asarray(pose, jnp.float32)
+        scores = {t.name: _one_term(model, t, pose, obs, frame0, pose0) for t in active}
+        want = -20.0 * sum(
+            t.weight * ((1 - scores[t.name]) if t.kind == "similarity" else scores[t.name])
+            for t in active
+        )
+        assert float(chain_scored.log_likelihood[p]) == pytest.approx(want, abs=1e-4)
+        # The elbow's factor, scored with the shoulder where the pose has it.
+        j = model.chain.index(ELBOW)
+        current = pose[np.asarray(model.chain.tracked)]
+        dyn = model.init_dynamics(current)
+        got = model.score(j, pose[ELBOW][None], current, dyn, obs)
+        mine = [t for t in active if ELBOW in t.factors]
+        want = -20.0 * sum(t.weight * (1 - scores[t.name]) for t in mine)
+        assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
+        sim = sum(t.weight * scores[t.name] for t in mine) / sum(t.weight for t in mine)
+        assert float(got.similarity[0]) == pytest.approx(sim, abs=1e-6)
+    assert k == (3 if root == "tracked" else 2)
+
+
+def test_a_toy_term_changes_the_track_without_touching_the_filters(frames_and_pose):
+    frames, cam, truth = rendered_sequence(12, seed=2)
+    seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
+    plain = hjm.track(seq, particles=30, root="fixed")
+    settings = hjm.Settings(terms=(*hjm.Settings().terms, ELBOW_PATCH))
+    toy = hjm.track(seq, particles=30, root="fixed", settings=settings)
+    assert np.all(np.isfinite(toy.joints)) and not np.array_equal(plain.joints, toy.joints)
+
+
+def test_bad_terms_are_refused_by_name():
+    for term, says in [
+        (Term("x", "disc", (WRIST,), (WRIST,)), "unknown region 'disc'"),
+        (Term("x", "limb", (WRIST,), (WRIST,)), "takes 2 joints"),
+        (Term("x", "patch", (WRIST,), (WRIST,), kind="bonus"), "kind must be"),
+        (Term("x", "patch", (WRIST,), (WRIST,), reference="nothing"), "is no term"),
+        (Term("forearm", "patch", (WRIST,), (WRIST,)), "unique"),
+    ]:
+        with pytest.raises(hjm.InputError, match=says):
+            hjm.Settings(terms=(*hjm.Settings().terms, term)).validate()
+
+
+def test_traced_settings_and_view_weights_share_one_program():
+    """Sequences that differ only in traced settings (likelihood scale, lost threshold) and
+    view weights run the same compiled program, and those numbers are honoured."""
+    frames, cam, truth = rendered_sequence(10, seed=3)
+    seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
+    first = hjm.track(seq, particles=20, root="fixed")
+    sharper = hjm.Settings(likelihood_scale=60.0, lost_similarity=0.5)
+    seq.view_weights = np.array([0.5])
+    with count_compiles() as n:
+        other = hjm.track(seq, particles=20, root="fixed", settings=sharper)
+    assert n[0] == 0
+    assert not np.array_equal(first.joints, other.joints)
+    seq.view_weights = np.array([1.0])
+    again = hjm.track(seq, particles=20, root="fixed")
+    np.testing.assert_array_equal(first.joints, again.joints)
+
+
+def test_lost_threshold_is_read_from_the_scene():
+    """lost_similarity 1.01 flags every frame lost; 0 flags none."""
+    frames, cam, truth = rendered_sequence(6, seed=3)
+    seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
+    everything = hjm.track(
+        seq, particles=10, root="fixed", settings=hjm.Settings(lost_similarity=1.01)
+    )
+    nothing = hjm.track(seq, particles=10, root="fixed", settings=hjm.Settings(lost_similarity=0.0))
+    assert everything.info["lost"][1:].all() and not nothing.info["lost"].any()
+    sim = nothing.info["similarity"]
+    assert np.all((sim > 0) & (sim <= 1 + 1e-6))
+
+
+def test_core_layers_import_neither_opencv_nor_files_nor_the_application():
+    code = (
+        "import sys\n"
+        "import hjm_jax.filters.hjm, hjm_jax.filters.naive, hjm_jax.arm.model\n"
+        "import hjm_jax.tracking.programs\n"
+        "bad = [m for m in sys.modules if m == 'cv2' or m.startswith(('hjm_jax.app',\n"
+        "       'hjm_jax.data.files', 'hjm_jax.data.sequence', 'hjm_jax.data.opencv',\n"
+        "       'hjm_jax.scenes'))]\n"
+        "print(bad)\n"
+        "sys.exit(1 if bad else 0)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+
+
+def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_pose):
+    """The shoulder's factor reaches below its joint: the upper arm is scored to the elbow
+    moved with the shoulder hypothesis (and its predicted relative motion), on its sphere."""
+    frames, cams, truth = frames_and_pose
+    settings = hjm.Settings().validate()
+    model = _model(settings, frames, cams, truth[0])
+    frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
+    obs = frames[1][None]
+    current = jnp.asarray(truth[0], jnp.float32)
+    dyn = model.init_dynamics(current)
+    dyn = dyn._replace(mean=dyn.mean.at[1].set(jnp.array([5.0, 0.0, -3.0])))
+    shoulder = current[SHOULDER] + jnp.array([12.0, -4.0, 6.0])
+    got = model.score(0, shoulder[None], current, dyn, obs)
+    elbow = current[ELBOW] + (shoulder - current[SHOULDER]) + dyn.mean[1]
+    bone = jnp.linalg.norm(current[ELBOW] - current[SHOULDER])
+    elbow = shoulder + (elbow - shoulder) * bone / jnp.linalg.norm(elbow - shoulder)
+    pose = current.at[SHOULDER].set(shoulder).at[ELBOW].set(elbow)
+    terms = {t.name: t for t in settings.terms}
+    s_patch = _one_term(model, terms["shoulder_patch"], pose, obs, frame0, pose0)
+    s_upper = _one_term(model, terms["upper_arm"], pose, obs, frame0, pose0)
+    want = -20.0 * ((1 - s_patch) + (1 - s_upper))
+    assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
