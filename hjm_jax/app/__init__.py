@@ -1,0 +1,1 @@
+"""The application: the `hjm` command line, batch runs, several processes, the demo, overlays."""

@@ -1,0 +1,1 @@
+"""The arm model: projection, sphere constraint, dynamics, appearance, likelihood (pure JAX)."""

@@ -108,25 +108,11 @@ def sample_image(
     if interpolation == "nearest":
         words, inside = sample_words(image, size, xs, ys)
         return unpack_rgb(words), inside
-    w, h = size[0], size[1]
     inside = _inside(size, xs, ys)
-    x = jnp.clip(xs, 0.0, w - 1.0)
-    y = jnp.clip(ys, 0.0, h - 1.0)
-    width = image.shape[1]
-    flat = image.reshape(-1)
-    x0f, y0f = jnp.floor(x), jnp.floor(y)
-    fx, fy = (x - x0f)[:, None], (y - y0f)[:, None]
-    x0 = x0f.astype(jnp.int32)
-    y0 = y0f.astype(jnp.int32)
-    # The +1 neighbour is clamped inside the view; its weight is 0 on the last row/column.
-    x1 = jnp.minimum(x0 + 1, (w - 1.0).astype(jnp.int32))
-    y1 = jnp.minimum(y0 + 1, (h - 1.0).astype(jnp.int32))
-    # One fused gather of the four neighbours.
-    idx = jnp.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1])
-    c = unpack_rgb(flat[idx])
-    top = c[0] * (1.0 - fx) + c[1] * fx
-    bottom = c[2] * (1.0 - fx) + c[3] * fx
-    return top * (1.0 - fy) + bottom * fy, inside
+    colours = _sample_packed(
+        image.reshape(-1), 0, image.shape[1], size[0], size[1], xs, ys, "bilinear"
+    )
+    return colours, inside
 
 
 def _normalise(hist: Float[Array, " bins"]) -> Float[Array, " bins"]:
@@ -265,7 +251,7 @@ def region_histograms(
         words = flat.at[base + row * width + col].get(mode="promise_in_bounds")
         cells = word_bins(words.reshape(-1), bins).reshape(words.shape) + offsets
         return _scatter_histograms(cells, weights, num_regions, num_cells)
-    colours = _sample_regions(flat, base, width, w, h, xs, ys, interpolation)
+    colours = _sample_packed(flat, base, width, w, h, xs, ys, interpolation)
     if kind == "hard":
         cells = bin_index(colours.reshape(-1, 3), bins).reshape(xs.shape) + offsets
         return _scatter_histograms(cells, weights, num_regions, num_cells)
@@ -292,8 +278,9 @@ def _normalise_rows(hist: Float[Array, "regions cells"]) -> Float[Array, "region
     return hist / jnp.where(total > 0, total, 1.0)
 
 
-def _sample_regions(flat, base, width, w, h, xs, ys, interpolation):
-    """Colours (R, S, 3) at sub-pixel positions, as `sample_image` per region."""
+def _sample_packed(flat, base, width, w, h, xs, ys, interpolation):
+    """Colours (..., 3) of packed pixels at sub-pixel (xs, ys), clamped into a w x h view
+    that starts at word `base` of `flat` (rows `width` words apart)."""
     x = jnp.clip(xs, 0.0, w - 1.0)
     y = jnp.clip(ys, 0.0, h - 1.0)
     if interpolation == "nearest":
@@ -305,7 +292,7 @@ def _sample_regions(flat, base, width, w, h, xs, ys, interpolation):
     x1 = jnp.minimum(x0 + 1, (w - 1.0).astype(jnp.int32))
     y1 = jnp.minimum(y0 + 1, (h - 1.0).astype(jnp.int32))
     idx = jnp.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1])
-    c = unpack_rgb(flat[base[None] + idx])
+    c = unpack_rgb(flat[jnp.asarray(base)[None] + idx])
     top = c[0] * (1.0 - fx) + c[1] * fx
     bottom = c[2] * (1.0 - fx) + c[3] * fx
     return top * (1.0 - fy) + bottom * fy

@@ -1,0 +1,1 @@
+"""Data: cameras, files, sequences, tracks, evaluation (NumPy and OpenCV, no JAX)."""

@@ -1,0 +1,1 @@
+"""The filters: the HJM filter, the naive filter, what they share, resamplers (pure JAX)."""

@@ -1,0 +1,1 @@
+"""Rendered scenes with ground truth: motions, the renderer, `hjm synth`."""

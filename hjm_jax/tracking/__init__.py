@@ -1,0 +1,1 @@
+"""Tracking: validated options, the jitted programs, the host stream, `track` / `track_batch`."""
