@@ -74,7 +74,8 @@ def unpack_rgb(words: UInt32[Array, "..."]) -> Float[Array, "... 3"]:
 
 
 def _inside(size, xs, ys):
-    w, h = size[0], size[1]
+    """Which samples lie in a view of `size` (..., 2) = (width, height)."""
+    w, h = size[..., 0], size[..., 1]
     return (xs >= 0.0) & (ys >= 0.0) & (xs <= w - 1.0) & (ys <= h - 1.0)
 
 
@@ -238,8 +239,7 @@ def region_histograms(
     num_regions, num_samples = xs.shape
     size = sizes[views][:, None, :]  # (R, 1, 2): each region's own view size
     w, h = size[..., 0], size[..., 1]
-    inside = (xs >= 0.0) & (ys >= 0.0) & (xs <= w - 1.0) & (ys <= h - 1.0)
-    weights = jnp.where(inside, weights, 0.0)
+    weights = jnp.where(_inside(size, xs, ys), weights, 0.0)
     height, width = frames.shape[1], frames.shape[2]
     flat = frames.reshape(-1)
     base = (views * (height * width))[:, None]

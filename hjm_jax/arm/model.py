@@ -213,12 +213,6 @@ class ArmModel:
             scores = lax.map(one, x, batch_size=self.settings.block_size)
         return self._fold(which, scores)
 
-    def log_likelihood_of_pose(self, pose, obs, kind: str | None = None):
-        """The whole arm's (log-likelihood, similarity) at one (3, 3) pose: for diagnostics
-        and gradients (`kind="soft"` differentiates through the soft histogram)."""
-        which = tuple(range(len(self.table.terms)))
-        return self._fold(which, self._scores(which, pose, obs, kind))
-
     # Estimates.
 
     def estimate(self, j, mean, parent_estimate):
