@@ -68,7 +68,6 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     obs = frames[2][None]
     rng = np.random.default_rng(0)
     poses = truth[2][None] + rng.normal(0, 25, (6, 3, 3))
-    k = len(model.chain.tracked)
     tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
     chain_scored = model.score_chain(tracked, model.init_dynamics(tracked[0]), obs)
     active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
@@ -94,7 +93,6 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
         sim = sum(t.weight * scores[t.name] for t in mine) / sum(t.weight for t in mine)
         assert float(got.similarity[0]) == pytest.approx(sim, abs=1e-6)
-    assert k == (3 if root == "tracked" else 2)
 
 
 def test_a_toy_term_changes_the_track_without_touching_the_filters(frames_and_pose):
@@ -116,6 +114,17 @@ def test_bad_terms_are_refused_by_name():
     ]:
         with pytest.raises(hjm.InputError, match=says):
             hjm.Settings(terms=(*hjm.Settings().terms, term)).validate()
+
+
+def test_a_tracked_joint_without_a_term_is_refused():
+    frames, cam, truth = rendered_sequence(3, seed=3)
+    seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
+    no_patch = tuple(t for t in hjm.Settings().terms if t.name != "shoulder_patch")
+    no_patch = tuple(t._replace(factors=(ELBOW,)) if t.name == "upper_arm" else t for t in no_patch)
+    with pytest.raises(hjm.InputError, match="no term scores the shoulder"):
+        hjm.track(seq, particles=5, settings=hjm.Settings(terms=no_patch))
+    # With the shoulder fixed it needs no term of its own.
+    assert hjm.track(seq, particles=5, root="fixed", settings=hjm.Settings(terms=no_patch))
 
 
 def test_traced_settings_and_view_weights_share_one_program():

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hjm_jax.errors import InputError
-from hjm_jax.joints import ROOTS, Chain, chain
+from hjm_jax.joints import JOINTS, ROOTS, Chain, chain
 from hjm_jax.settings import Settings
 
 METHODS = ("hjm", "naive")
@@ -113,4 +113,11 @@ def resolve(
     particles = check_options(particles, method, root, seed)
     check_positive_whole("chunk_size", chunk_size)
     check_memory(particles * at_once, method, root, settings, views)
-    return RunOptions(particles, method, chain(root), int(seed), settings, int(chunk_size))
+    tracked = chain(root)
+    scored = {j for t in settings.terms for j in t.factors}
+    for arm_joint in tracked.tracked:
+        if arm_joint not in scored:
+            raise InputError(
+                f"settings.terms: no term scores the {JOINTS[arm_joint]} (tracked with --root {root})"
+            )
+    return RunOptions(particles, method, tracked, int(seed), settings, int(chunk_size))
