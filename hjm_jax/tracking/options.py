@@ -118,6 +118,7 @@ def resolve(
     for arm_joint in tracked.tracked:
         if arm_joint not in scored:
             raise InputError(
-                f"settings.terms: no term scores the {JOINTS[arm_joint]} (tracked with --root {root})"
+                f"settings.terms: no term scores the {JOINTS[arm_joint]} "
+                f"(tracked with --root {root})"
             )
     return RunOptions(particles, method, tracked, int(seed), settings, int(chunk_size))
