@@ -38,6 +38,17 @@ def _whole(flag: str, low: int = 1):
     return parse
 
 
+def _range_mm(text: str) -> tuple[float, float]:
+    parts = text.split(":")
+    try:
+        lo, hi = (float(parts[0]), float(parts[-1])) if len(parts) <= 2 else (0.0, -1.0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be MM or MM:MM, got {text!r}") from None
+    if not 500.0 <= lo <= hi <= 100_000.0:
+        raise argparse.ArgumentTypeError(f"must be MM or LO:HI within 500-100000, got {text!r}")
+    return lo, hi
+
+
 def _positive(text: str) -> float:
     try:
         value = float(text)
@@ -86,9 +97,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_whole("--seed", 0), default=0)
     p.add_argument("--fps", type=_positive, default=60.0)
     p.add_argument("--frames", type=_whole("--frames", 2), default=300)
-    p.add_argument("--background")
+    p.add_argument(
+        "--background",
+        metavar="IMAGE",
+        help="an image file; 'photo' (a built-in photograph per view) or 'photo:NAME' "
+        "(see --list); default: procedural clutter",
+    )
     p.add_argument("--arm", choices=("right", "left"), default="right")
-    p.add_argument("--list", action="store_true", help="list the built-in motions")
+    p.add_argument(
+        "--distance",
+        type=_range_mm,
+        metavar="MM[:MM]",
+        help="cameras this far (or in this range) from the subject with an ordinary lens: a "
+        "small subject as in real recordings (default: the motion fills the frame)",
+    )
+    p.add_argument(
+        "--clothing",
+        choices=("striped", "plain"),
+        help="striped high-contrast sleeves, or one plain shirt colour (default: striped)",
+    )
+    p.add_argument(
+        "--occluders",
+        type=_whole("--occluders", 0),
+        help="poles and bars between the first camera and the subject (default: 0)",
+    )
+    p.add_argument(
+        "--realistic",
+        action="store_true",
+        help="the conditions of real recordings: --distance 3000:5000 --clothing plain "
+        "--background photo --occluders 1 (each overridable)",
+    )
+    p.add_argument("--list", action="store_true", help="list the built-in motions and photos")
 
     p = sub.add_parser("batch", help="track every sequence folder under ROOT")
     p.add_argument("root_dir", metavar="ROOT")
@@ -232,8 +271,11 @@ def cmd_synth(args) -> int:
     from hjm_jax.scenes.motions import BUILT_IN, built_in, read_motion
 
     if args.list:
+        from hjm_jax.scenes.synth import photo_names
+
         for name, (_, what) in BUILT_IN.items():
             print(f"{name:<10}{what}")
+        print("photos (--background photo:NAME): " + ", ".join(photo_names()))
         return 0
     if not args.motion:
         raise InputError("synth: give a MOTION (a built-in name, see --list, or a motion file)")
@@ -243,7 +285,15 @@ def cmd_synth(args) -> int:
 
     out = Path(args.out)
     prepare_output_folder(out)
-    background = load_background(args.background) if args.background else None
+    real = args.realistic
+    if real:
+        args.distance = args.distance or (3000.0, 5000.0)
+        args.background = args.background or "photo"
+    clothing = args.clothing or ("plain" if real else "striped")
+    occluders = (1 if real else 0) if args.occluders is None else args.occluders
+    background = args.background
+    if background and background != "photo":
+        background = load_background(background)
     if args.motion in BUILT_IN:
         points = built_in(args.motion, args.frames, args.fps, args.seed)
     else:
@@ -256,6 +306,9 @@ def cmd_synth(args) -> int:
         fps=args.fps,
         background=background,
         arm=args.arm,
+        distance=args.distance,
+        clothing=clothing,
+        occluders=occluders,
     )
     frames = next(iter(points.values())).shape[0]
     print(f"wrote {out}: {frames} frames, {args.views} view(s), {args.fps:g} fps")

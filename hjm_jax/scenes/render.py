@@ -13,6 +13,7 @@ texture fixed to the limb and cylinder shading, so the arm's appearance moves wi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,6 +44,8 @@ LIMBS = (
 )
 HEAD_RADIUS = 105.0
 HAND_RADIUS = 45.0
+# Round parts: (point, radius mm), textured as skin.
+BLOBS = (("head", HEAD_RADIUS), ("right_wrist", HAND_RADIUS), ("left_wrist", HAND_RADIUS))
 
 
 def complete_body(points: dict[str, np.ndarray], arm: str = "right") -> dict[str, np.ndarray]:
@@ -80,12 +83,56 @@ class Look:
     skin: np.ndarray  # (3,)
 
     @staticmethod
-    def random(rng: np.random.Generator) -> Look:
+    def random(rng: np.random.Generator, clothing: str = "striped") -> Look:
+        """A random look: "striped" (high-contrast textured sleeves, each part its own colour)
+        or "plain" (one shirt colour with little texture, as real clothing mostly is)."""
+        if clothing == "plain":
+            return Look.plain(rng)
         base = rng.uniform(40, 220, (4, 3))
         stripe = np.clip(base + rng.choice([-1, 1], (4, 1)) * rng.uniform(50, 110, (4, 3)), 0, 255)
         skin = np.array([224.0, 172.0, 140.0]) * rng.uniform(0.6, 1.05)
         base[3], stripe[3] = skin, skin * 0.9
         return Look(base, stripe, rng.uniform(2.0, 6.0, 4), skin)
+
+    @staticmethod
+    def plain(rng: np.random.Generator) -> Look:
+        """Plain clothing: torso and sleeves one common shirt colour (the sleeves a shade
+        apart at most), a faint weave, and short sleeves (a bare forearm) one time in three."""
+        shirt = SHIRTS[rng.integers(len(SHIRTS))] * rng.uniform(0.85, 1.15, 3)
+        base = np.stack([shirt * rng.uniform(0.93, 1.07, 3) for _ in range(4)])
+        skin = np.array([224.0, 172.0, 140.0]) * rng.uniform(0.45, 1.05)
+        base[3] = skin
+        if rng.random() < 1 / 3:
+            base[2] = skin
+        base = np.clip(base, 0, 255)
+        stripe = np.clip(base * rng.uniform(0.94, 0.99), 0, 255)
+        return Look(base, stripe, rng.uniform(6.0, 12.0, 4), skin)
+
+
+# Common shirt colours (RGB): navy, grey, black, white, beige, olive, red, light blue, brown.
+SHIRTS = np.array(
+    [
+        [40, 50, 90],
+        [128, 128, 128],
+        [35, 35, 38],
+        [225, 225, 220],
+        [200, 180, 150],
+        [85, 95, 60],
+        [170, 40, 45],
+        [140, 170, 210],
+        [110, 80, 60],
+    ],
+    np.float64,
+)
+
+
+class Occluder(NamedTuple):
+    """A capsule in the world (e.g. a pole, a chair back) drawn in depth order with the body."""
+
+    a: np.ndarray  # (3,) world mm
+    b: np.ndarray  # (3,)
+    radius: float  # mm
+    colour: np.ndarray  # (3,) RGB
 
 
 def undistort_normalised(
@@ -172,40 +219,35 @@ class ViewRenderer:
         colour = np.where(stripe_on[:, None], stripe, base).astype(np.float32) * shade[:, None]
         img[y0:y1, x0:x1][mask] = colour
 
-    def draw(self, body: dict[str, np.ndarray], look: Look, gain: float = 1.0) -> np.ndarray:
-        """The ideal canvas of one frame: background and body, far to near, RGB float."""
+    def draw(
+        self,
+        body: dict[str, np.ndarray],
+        look: Look,
+        gain: float = 1.0,
+        occluders: tuple[Occluder, ...] = (),
+    ) -> np.ndarray:
+        """The ideal canvas of one frame: background, body and occluders, far to near, RGB
+        float."""
         img = self.background * gain
-        parts = []
-        for i, (p, q, radius, tex) in enumerate(LIMBS):
-            (a, b), (za, zb) = self.ideal(np.stack([body[p], body[q]]))
-            if min(za, zb) <= 10.0:
-                continue
-            parts.append(
-                ((za + zb) / 2, "limb", i, a, b, radius * self.f / za, radius * self.f / zb, tex)
-            )
-        for name, radius, tex in (
-            ("head", HEAD_RADIUS, 3),
-            ("right_wrist", HAND_RADIUS, 3),
-            ("left_wrist", HAND_RADIUS, 3),
-        ):
-            (c,), (z,) = self.ideal(body[name][None])
-            if z > 10.0:
-                r = radius * self.f / z
-                parts.append((z, "blob", 100 + len(parts), c, c, r, r, tex))
+        parts = []  # (depth, phase, a, b, ra, rb, base, stripe, stripes)
+        capsules = [(body[p], body[q], radius, tex) for p, q, radius, tex in LIMBS]
+        capsules += [(body[n], body[n], radius, 3) for n, radius in BLOBS]
+        for i, (p, q, radius, tex) in enumerate(capsules):
+            colours = (look.base[tex], look.stripe[tex], look.stripes[tex])
+            parts += self._part(p, q, radius, 0.37 * i, colours)
+        for o in occluders:
+            parts += self._part(o.a, o.b, o.radius, 0.0, (o.colour, o.colour * 0.95, 1.0))
         parts.sort(key=lambda item: -item[0])
-        for _, _, i, a, b, ra, rb, tex in parts:
-            self._capsule(
-                img,
-                a,
-                b,
-                ra,
-                rb,
-                look.base[tex] * gain,
-                look.stripe[tex] * gain,
-                look.stripes[tex],
-                0.37 * i,
-            )
+        for _, phase, a, b, ra, rb, (base, stripe, stripes) in parts:
+            self._capsule(img, a, b, ra, rb, base * gain, stripe * gain, stripes, phase)
         return img
+
+    def _part(self, p, q, radius, phase, colours):
+        """A capsule's canvas geometry, as a one-item list (none when behind the camera)."""
+        (a, b), (za, zb) = self.ideal(np.stack([p, q]))
+        if min(za, zb) <= 10.0:
+            return []
+        return [((za + zb) / 2, phase, a, b, radius * self.f / za, radius * self.f / zb, colours)]
 
     def finish(self, canvas: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
         """Resample the ideal canvas into the real camera, add sensor noise, quantise."""
@@ -260,6 +302,7 @@ def render_view(
     noise: float = 2.5,
     drift: float = 0.0,
     blur: bool = False,
+    occluders: tuple[Occluder, ...] = (),
 ) -> np.ndarray:
     """All frames (T, H, W, 3) uint8 RGB of one view of a body given as {point: (T, 3)}.
 
@@ -274,9 +317,9 @@ def render_view(
     for t in range(num):
         gain = 1.0 + drift * np.sin(2 * np.pi * t / max(num, 1) + phase)
         pose = {k: v[t] for k, v in body.items()}
-        canvas = view.draw(pose, look, gain)
+        canvas = view.draw(pose, look, gain, occluders)
         if blur and t > 0:
             half = {k: 0.5 * (v[t] + v[t - 1]) for k, v in body.items()}
-            canvas = 0.5 * (canvas + view.draw(half, look, gain))
+            canvas = 0.5 * (canvas + view.draw(half, look, gain, occluders))
         frames[t] = view.finish(canvas, rng, noise)
     return frames
