@@ -24,8 +24,21 @@ VELOCITY_MODELS = ("ar2", "constant", "none")
 INTERPOLATIONS = ("bilinear", "nearest")
 HISTOGRAMS = ("hard", "soft")
 TERM_KINDS = ("similarity", "penalty")
-# Region samplers (`hjm_jax.arm.regions`) and how many arm joints each is drawn from.
-REGION_JOINTS = {"patch": 1, "limb": 2}
+ESTIMATORS = ("mode", "mean")
+# Region samplers and priors (`hjm_jax.arm.likelihood`) and how many arm joints each reads.
+REGION_JOINTS = {
+    "patch": 1,
+    "limb": 2,
+    "disc": 1,
+    "beyond": 2,
+    "bands": 2,
+    "template": 1,
+    "flexion": 3,
+}
+PRIOR_REGIONS = ("flexion",)
+# A term whose reference is this compares its region with the same region of the background
+# model (frame 0, refreshed where the arm is not) rather than with a frame-0 region.
+BACKGROUND = "@background"
 
 # Arm joints, in SPEC's order: the seed's j0, j1, j2.
 SHOULDER, ELBOW, WRIST = 0, 1, 2
@@ -36,9 +49,12 @@ class Term(NamedTuple):
 
     Attributes:
         name: unique within the table.
-        region: the sampler, a key of `REGION_JOINTS`: "patch" (a square around one joint)
-            or "limb" (the rectangle between two joints).
-        joints: the arm joints the region is drawn from (one for a patch, two for a limb).
+        region: the sampler, a key of `REGION_JOINTS`: "patch" (a square around one joint),
+            "limb" (the rectangle between two joints), "disc" (around one joint), "beyond"
+            (the limb's continuation past its child joint), "bands" (strips outside the
+            limb's long sides); or a prior on the pose with no image: "flexion" (the elbow
+            past the human range, radians).
+        joints: the arm joints the region is drawn from (parent first for two).
         factors: the arm joints whose HJM factor includes the term. A factor may include a
             term that reaches below its joint: the lower joints are then predicted from the
             hypothesis (e.g. the shoulder's factor scores the upper arm to a predicted elbow).
@@ -46,7 +62,10 @@ class Term(NamedTuple):
         kind: "similarity" (Bhattacharyya with the reference; enters the normaliser, the lost
             test and the reported similarity) or "penalty" (a similarity that should be low:
             subtracted, e.g. the region beyond a limb's end looking like the limb).
-        reference: the term whose frame-0 region is this term's reference ("" for its own).
+        reference: the term whose frame-0 region is this term's reference ("" for its own),
+            or `BACKGROUND`: the same region in the background model. A penalty against the
+            background says "this must not look like what is behind the arm"; a similarity
+            against it (for the bands beside a limb) "this must".
     """
 
     name: str
@@ -65,6 +84,99 @@ SEED_TERMS = (
     Term("shoulder_patch", "patch", (SHOULDER,), factors=(SHOULDER,)),
     Term("upper_arm", "limb", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW)),
     Term("forearm", "limb", (ELBOW, WRIST), factors=(WRIST,)),
+)
+
+# Every built-in term by name: the seed's, and the additions for real footage. Each is
+# switchable (leave it out of `Settings.terms`); weights and factors were set by measurement
+# (benchmarks/ablation.py, README). The forearm enters the elbow's factor too: an elbow
+# hypothesis carries the wrist with it, and the forearm (not the upper arm against a torso of
+# the same cloth) is what tells elbows apart.
+TERMS = {
+    t.name: t
+    for t in (
+        *SEED_TERMS[:2],
+        Term("forearm", "limb", (ELBOW, WRIST), factors=(ELBOW, WRIST)),
+        Term("shoulder_template", "template", (SHOULDER,), factors=(SHOULDER,)),
+        Term("elbow_disc", "disc", (ELBOW,), factors=(ELBOW,), weight=0.5),
+        Term("hand_disc", "disc", (WRIST,), factors=(WRIST,), weight=0.5),
+        Term(
+            "forearm_beyond",
+            "beyond",
+            (ELBOW, WRIST),
+            factors=(WRIST,),
+            weight=0.5,
+            kind="penalty",
+            reference="forearm",
+        ),
+        Term(
+            "flexion",
+            "flexion",
+            (SHOULDER, ELBOW, WRIST),
+            factors=(WRIST,),
+            weight=5.0,
+            kind="penalty",
+        ),
+        # Measured and left out of the defaults (README: they did not pay on plain clothing
+        # over real photographs): bands beside the limbs against the limbs' references, and
+        # the background model's terms.
+        Term(
+            "forearm_bands",
+            "bands",
+            (ELBOW, WRIST),
+            factors=(WRIST,),
+            weight=0.5,
+            kind="penalty",
+            reference="forearm",
+        ),
+        Term(
+            "upper_arm_bands",
+            "bands",
+            (SHOULDER, ELBOW),
+            factors=(SHOULDER, ELBOW),
+            weight=0.5,
+            kind="penalty",
+            reference="upper_arm",
+        ),
+        Term(
+            "forearm_background",
+            "limb",
+            (ELBOW, WRIST),
+            factors=(WRIST,),
+            weight=0.5,
+            kind="penalty",
+            reference=BACKGROUND,
+        ),
+        Term(
+            "hand_background",
+            "disc",
+            (WRIST,),
+            factors=(WRIST,),
+            weight=0.5,
+            kind="penalty",
+            reference=BACKGROUND,
+        ),
+        Term(
+            "forearm_sides",
+            "bands",
+            (ELBOW, WRIST),
+            factors=(WRIST,),
+            weight=0.5,
+            reference=BACKGROUND,
+        ),
+    )
+}
+# The default likelihood (the seed's shoulder patch gives way to the template).
+DEFAULT_TERMS = tuple(
+    TERMS[n]
+    for n in (
+        "upper_arm",
+        "forearm",
+        "shoulder_template",
+        "elbow_disc",
+        "hand_disc",
+        "forearm_beyond",
+        "flexion",
+    )
 )
 
 
@@ -101,8 +213,29 @@ class Settings(NamedTuple):
     # barely sees depth, so a depth velocity read off past estimates is mostly their drift,
     # and extrapolating it makes the drift run away. Several views see depth: gain 1 there.
     depth_velocity_gain: float = 0.0
-    # Appearance: regions and colour histograms.
+    # Appearance: regions and colour histograms. Regions are sized by each limb's apparent
+    # width: read off frame 0 per view (`measure_width`), else the seed's ArmHeight; with
+    # `width_with_depth` it then follows the limb's depth (z0 / z), a weak depth cue.
     arm_height: float = 10.0  # the seed's ArmHeight, px
+    measure_width: bool = True
+    width_edge: float = 0.5  # a strip stops being the limb below this similarity to its axis
+    width_with_depth: bool = False
+    limb_fill: float = 0.7  # the limb rectangle's height over the limb's width
+    disc_scale: float = 0.6  # a disc's radius over its limb's width
+    beyond: float = 1.5  # length of the region beyond a limb's end, in widths
+    band_gap: float = 0.2  # between a limb's side and its band, in widths
+    band_width: float = 0.5  # of each band, in widths
+    max_flexion: float = 155.0  # degrees: the elbow's human range ends here (the prior)
+    # Spatial templates (region "template"): side in limb widths, samples per side, and the
+    # colour difference (grey levels) at which a sample matches exp(-1/2).
+    template_scale: float = 4.0
+    template_samples: int = 8
+    template_sigma: float = 30.0
+    # The background model (for terms against `BACKGROUND`): frame 0, refreshed every
+    # `background_every` frames wherever the estimated arm is more than `background_margin`
+    # limb widths away (static cameras: what is not the arm is mostly what was there).
+    background_every: int = 10
+    background_margin: float = 2.5
     samples_along: int = 12
     samples_across: int = 4
     patch_size: float = 12.0  # side of the square around a joint's projection, px
@@ -113,12 +246,33 @@ class Settings(NamedTuple):
     interpolation: str = "nearest"  # for weighting; the soft histogram path samples bilinearly
     # Likelihood: log p(z | x) = -likelihood_scale * (sum over similarity terms and views of
     # weight * (1 - similarity) + sum over penalty terms and views of weight * penalty).
-    terms: tuple[Term, ...] = SEED_TERMS
+    terms: tuple[Term, ...] = DEFAULT_TERMS
     likelihood_scale: float = 20.0  # traced
+    # Annealed layers per joint and frame (the HJM filter; 1 is the seed's single layer):
+    # re-weight by a softened likelihood (ESS kept at `layer_ess` N), resample, perturb with
+    # noise shrunk by `layer_shrink` per layer; the last layer weights by the likelihood.
+    layers: int = 1
+    layer_shrink: float = 0.5
+    layer_ess: float = 0.5
+    # Image-driven proposals (ICONDENSATION): a share of the particles of the joint that
+    # `image_term` ends at (the hand disc's: the wrist) drawn where the first view's image
+    # looks like that term's reference, over a grid of `image_grid`^2 cells the joint can
+    # reach, cells weighted exp(image_sharpness * back-projection); weights corrected by
+    # prior / proposal. 0 turns it off.
+    image_fraction: float = 0.25
+    image_term: str = "hand_disc"
+    image_grid: int = 16
+    image_sharpness: float = 20.0
     # Resampling.
     resampler: str = "systematic"
     resample_threshold: float = 1.0  # resample when ESS < threshold * N (1.0: every frame)
-    # Estimates are weighted means, eq. (10); put back on the bone-length sphere when True.
+    # A joint's estimate: "mode" climbs from the best particle to the cloud's dominant mode
+    # (weighted mean shift, `mode_steps` steps of a Gaussian kernel `mode_bandwidth` mm), so
+    # two depth branches are not averaged into a pose that is neither; "mean" is eq. (10).
+    # Put back on the bone-length sphere when `project_estimate`.
+    estimator: str = "mode"
+    mode_bandwidth: float = 30.0
+    mode_steps: int = 4
     project_estimate: bool = True
     # A joint is flagged lost when its best particle's similarity is below this (traced). A
     # lost joint keeps its prediction and, after a few lost frames, widens its proposal.
@@ -127,15 +281,67 @@ class Settings(NamedTuple):
     # The naive filter scores its N^K whole-arm particles in blocks of this many.
     block_size: int = 4096
 
+    @staticmethod
+    def paper(**changes: Any) -> Settings:
+        """The seed paper's filter: its limb-histogram likelihood (ArmHeight-wide
+        rectangles, no other term), the dynamics' proposal alone, one layer, and the
+        weighted-mean estimate, eq. (10)."""
+        seed = dict(
+            terms=SEED_TERMS,
+            measure_width=False,
+            width_with_depth=False,
+            limb_fill=1.0,
+            estimator="mean",
+            image_fraction=0.0,
+        )
+        return Settings(**{**seed, **changes})
+
     def validate(self) -> Settings:
         """Raise InputError for a setting outside its domain; return it hashable (tuples)."""
         _one_of("resampler", self.resampler, RESAMPLERS)
         _one_of("velocity", self.velocity, VELOCITY_MODELS)
         _one_of("interpolation", self.interpolation, INTERPOLATIONS)
         _one_of("histogram", self.histogram, HISTOGRAMS)
+        _one_of("estimator", self.estimator, ESTIMATORS)
+        for name in (
+            "limb_fill",
+            "disc_scale",
+            "beyond",
+            "band_width",
+            "mode_bandwidth",
+            "template_scale",
+            "template_sigma",
+        ):
+            if not getattr(self, name) > 0:
+                raise InputError(f"settings.{name}: must be positive")
+        if not 0 < self.width_edge < 1:
+            raise InputError("settings.width_edge: must be between 0 and 1")
+        if not 0 <= self.image_fraction < 1:
+            raise InputError("settings.image_fraction: must be in [0, 1)")
+        if self.image_grid < 2 or not self.image_sharpness >= 0:
+            raise InputError("settings.image_grid must be at least 2, image_sharpness >= 0")
+        if self.layers < 1:
+            raise InputError("settings.layers: must be at least 1")
+        if not 0 < self.layer_shrink <= 1 or not 0 < self.layer_ess < 1:
+            raise InputError(
+                "settings.layer_shrink in (0, 1] and layer_ess in (0, 1): out of range"
+            )
+        if self.background_every < 1:
+            raise InputError("settings.background_every: must be at least 1")
+        if self.mode_steps < 0 or self.band_gap < 0 or self.background_margin < 0:
+            raise InputError(
+                "settings.mode_steps, band_gap and background_margin: must be at least 0"
+            )
         if len(self.sigma) != 3 or min(self.sigma) <= 0:
             raise InputError("settings.sigma: must hold three positive variances")
-        for name in ("samples_along", "samples_across", "patch_samples", "bins", "block_size"):
+        for name in (
+            "samples_along",
+            "samples_across",
+            "patch_samples",
+            "bins",
+            "block_size",
+            "template_samples",
+        ):
             if getattr(self, name) < 1:
                 raise InputError(f"settings.{name}: must be at least 1")
         if self.ar_history < 4:
@@ -146,9 +352,16 @@ class Settings(NamedTuple):
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
             raise InputError("settings.terms: term names must be unique")
+        regions = {t.name: t.region for t in terms}
         for t in terms:
+            if t.reference == BACKGROUND:
+                if t.region in PRIOR_REGIONS:
+                    raise InputError(f"settings.terms: {t.name}: a prior has no background")
+                continue
             if t.reference and t.reference not in names:
                 raise InputError(f"settings.terms: {t.name}'s reference {t.reference!r} is no term")
+            if regions.get(t.reference) in PRIOR_REGIONS:
+                raise InputError(f"settings.terms: {t.name}'s reference {t.reference!r} is a prior")
         return self._replace(
             sigma=tuple(float(v) for v in self.sigma),
             terms=terms,
@@ -189,6 +402,8 @@ def _check_term(term: Term) -> Term:
         raise InputError(f"{where}: joints and factors must be arm joints 0, 1, 2")
     if term.kind not in TERM_KINDS:
         raise InputError(f"{where}: kind must be one of {', '.join(TERM_KINDS)}")
+    if term.region in PRIOR_REGIONS and (term.kind != "penalty" or term.reference):
+        raise InputError(f"{where}: a prior ({term.region}) is a penalty with no reference")
     if not float(term.weight) >= 0:
         raise InputError(f"{where}: weight must be at least 0")
     return term._replace(joints=joints, factors=factors, weight=float(term.weight))

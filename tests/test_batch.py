@@ -49,22 +49,32 @@ from helpers import rendered_sequence
 import jax, hjm_jax as hjm
 frames, cam, truth = rendered_sequence()
 seqs = [hjm.Sequence.from_arrays(frames[:n], cam, truth[0], truth[:n]) for n in (20, 48, 33)]
-tracks = hjm.track_batch(seqs, particles=30, root="fixed", seed=1, batch_size=4, chunk_size=16)
+settings = hjm.Settings(image_fraction={fraction})
+tracks = hjm.track_batch(seqs, particles=30, root="fixed", seed=1, batch_size=4, chunk_size=16,
+                         settings=settings)
 print(json.dumps({{"devices": jax.device_count(), "joints": [t.joints.tolist() for t in tracks]}}))
 """
 
 
-def _run_sharded(devices: int) -> dict:
+def _run_sharded(devices: int, fraction: float = 0.0) -> dict:
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-    code = SHARDED.format(tests=str(Path(__file__).parent))
+    code = SHARDED.format(tests=str(Path(__file__).parent), fraction=fraction)
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_sharding_over_two_devices_changes_nothing():
-    one, two = _run_sharded(1), _run_sharded(2)
+@pytest.mark.parametrize("fraction", [0.0, 0.25])
+def test_sharding_over_two_devices_changes_nothing(fraction):
+    """Bit-identical with and without the image-driven proposals (whose rounding differed,
+    and tracks diverged by up to 60 mm, when the devices ran one program over a mesh)."""
+    one, two = _run_sharded(1, fraction), _run_sharded(2, fraction)
     assert one["devices"] == 1 and two["devices"] == 2
     # Each device runs the single-sequence program on its own sequence: bit-identical.
     for a, b in zip(one["joints"], two["joints"], strict=True):

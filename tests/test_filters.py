@@ -25,7 +25,7 @@ class ToyModel:
     def init_dynamics(self, estimates):
         return jnp.zeros((), estimates.dtype)
 
-    def update_dynamics(self, dynamics, estimates, lost):
+    def update_dynamics(self, dynamics, estimates, lost, obs):
         return dynamics
 
     def predict(self, j, x, parent_prev, parent_now, dynamics):
@@ -33,6 +33,9 @@ class ToyModel:
 
     def perturb(self, key, j, x, parent_now, spread):
         return x + jnp.sqrt(Q) * jax.random.normal(key, x.shape, x.dtype)
+
+    def propose(self, key, j, means, parent_now, spread, current, dynamics, obs):
+        return self.perturb(key, j, means, parent_now, spread), jnp.zeros(means.shape[0])
 
     def log_likelihood(self, j, x, obs):
         return -0.5 * jnp.sum((obs[j] - x) ** 2, -1) / R
@@ -45,8 +48,8 @@ class ToyModel:
         ll = -0.5 * jnp.sum((obs[None] - x) ** 2, (-1, -2)) / R
         return Scored(ll, ll)
 
-    def estimate(self, j, mean, parent_estimate):
-        return mean
+    def estimate(self, j, log_weights, x, parent_estimate):
+        return weighted_mean(log_weights, x)
 
     def refine(self, j, estimate, current, dynamics, obs):
         return estimate

@@ -49,9 +49,13 @@ def _one_term(model, term, pose, obs, frame0, pose0):
     by_name = {t.name: t for t in model.settings.terms}
     ref = by_name[term.reference] if term.reference else term
     table = likelihood.Table((term,), (ref,), (0,))
-    cams = model.scene.cameras
-    refs = likelihood.reference_histograms(model.settings, table, frame0, cams, pose0)
-    scores = likelihood.term_scores(model.settings, table, (0,), obs, cams, refs, jnp.ones(1), pose)
+    cams, geometry = model.scene.cameras, model.scene.geometry
+    st = model.settings
+    refs = likelihood.reference_histograms(st, table, frame0, cams, pose0, geometry)
+    templates = likelihood.reference_templates(st, table, frame0, cams, pose0, geometry)
+    scores = likelihood.term_scores(
+        st, table, (0,), obs, cams, refs, jnp.ones(1), pose, None, geometry, None, templates
+    )
     return float(scores[0])
 
 
@@ -68,6 +72,11 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     obs = frames[2][None]
     rng = np.random.default_rng(0)
     poses = truth[2][None] + rng.normal(0, 25, (6, 3, 3))
+    # On the bone-length spheres, as the factors put a joint's carried descendants.
+    bones = np.linalg.norm(np.diff(truth[0], axis=0), axis=-1)
+    for j in (ELBOW, WRIST):
+        d = poses[:, j] - poses[:, j - 1]
+        poses[:, j] = poses[:, j - 1] + d * (bones[j - 1] / np.linalg.norm(d, axis=-1))[:, None]
     tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
     chain_scored = model.score_chain(tracked, model.init_dynamics(tracked[0]), obs)
     active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
@@ -106,7 +115,10 @@ def test_a_toy_term_changes_the_track_without_touching_the_filters(frames_and_po
 
 def test_bad_terms_are_refused_by_name():
     for term, says in [
-        (Term("x", "disc", (WRIST,), (WRIST,)), "unknown region 'disc'"),
+        (Term("x", "blob", (WRIST,), (WRIST,)), "unknown region 'blob'"),
+        (Term("x", "flexion", (0, 1, 2), (WRIST,)), "a prior"),
+        (Term("x", "flexion", (0, 1, 2), (WRIST,), kind="penalty", reference="forearm"), "prior"),
+        (Term("x", "limb", (ELBOW, WRIST), (WRIST,), reference="flexion"), "is a prior"),
         (Term("x", "limb", (WRIST,), (WRIST,)), "takes 2 joints"),
         (Term("x", "patch", (WRIST,), (WRIST,), kind="bonus"), "kind must be"),
         (Term("x", "patch", (WRIST,), (WRIST,), reference="nothing"), "is no term"),
@@ -119,7 +131,7 @@ def test_bad_terms_are_refused_by_name():
 def test_a_tracked_joint_without_a_term_is_refused():
     frames, cam, truth = rendered_sequence(3, seed=3)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
-    no_patch = tuple(t for t in hjm.Settings().terms if t.name != "shoulder_patch")
+    no_patch = tuple(t for t in hjm.Settings().terms if t.name != "shoulder_template")
     no_patch = tuple(t._replace(factors=(ELBOW,)) if t.name == "upper_arm" else t for t in no_patch)
     with pytest.raises(hjm.InputError, match="no term scores the shoulder"):
         hjm.track(seq, particles=5, settings=hjm.Settings(terms=no_patch))
@@ -182,15 +194,17 @@ def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_po
     obs = frames[1][None]
     current = jnp.asarray(truth[0], jnp.float32)
     dyn = model.init_dynamics(current)
-    dyn = dyn._replace(mean=dyn.mean.at[1].set(jnp.array([5.0, 0.0, -3.0])))
+    velocity = dyn.velocity
+    velocity = velocity._replace(mean=velocity.mean.at[1].set(jnp.array([5.0, 0.0, -3.0])))
+    dyn = dyn._replace(velocity=velocity)
     shoulder = current[SHOULDER] + jnp.array([12.0, -4.0, 6.0])
     got = model.score(0, shoulder[None], current, dyn, obs)
-    elbow = current[ELBOW] + (shoulder - current[SHOULDER]) + dyn.mean[1]
+    elbow = current[ELBOW] + (shoulder - current[SHOULDER]) + velocity.mean[1]
     bone = jnp.linalg.norm(current[ELBOW] - current[SHOULDER])
     elbow = shoulder + (elbow - shoulder) * bone / jnp.linalg.norm(elbow - shoulder)
     pose = current.at[SHOULDER].set(shoulder).at[ELBOW].set(elbow)
     terms = {t.name: t for t in settings.terms}
-    s_patch = _one_term(model, terms["shoulder_patch"], pose, obs, frame0, pose0)
+    s_template = _one_term(model, terms["shoulder_template"], pose, obs, frame0, pose0)
     s_upper = _one_term(model, terms["upper_arm"], pose, obs, frame0, pose0)
-    want = -20.0 * ((1 - s_patch) + (1 - s_upper))
+    want = -20.0 * ((1 - s_template) + (1 - s_upper))
     assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)

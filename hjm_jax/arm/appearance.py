@@ -267,6 +267,41 @@ def region_histograms(
     return _normalise_rows(hist)
 
 
+def region_words(
+    frames: UInt32[Array, "views height width"],
+    sizes: Float[Array, "views 2"],
+    views: Int[Array, " regions"],
+    xs: Float[Array, "regions samples"],
+    ys: Float[Array, "regions samples"],
+) -> UInt32[Array, "regions samples"]:
+    """The packed words nearest to each sample, region r read in view `views[r]`."""
+    size = sizes[views][:, None, :]
+    height, width = frames.shape[1], frames.shape[2]
+    col = jnp.round(jnp.clip(xs, 0.0, size[..., 0] - 1.0)).astype(jnp.int32)
+    row = jnp.round(jnp.clip(ys, 0.0, size[..., 1] - 1.0)).astype(jnp.int32)
+    base = (views * (height * width))[:, None]
+    return frames.reshape(-1).at[base + row * width + col].get(mode="promise_in_bounds")
+
+
+def region_colours(
+    frames: UInt32[Array, "views height width"],
+    sizes: Float[Array, "views 2"],
+    views: Int[Array, " regions"],
+    xs: Float[Array, "regions samples"],
+    ys: Float[Array, "regions samples"],
+    interpolation: str = "bilinear",
+) -> tuple[Float[Array, "regions samples 3"], Bool[Array, "regions samples"]]:
+    """Colours (0..255) at each sample, region r read in view `views[r]`, and which samples
+    are inside their view."""
+    size = sizes[views][:, None, :]
+    height, width = frames.shape[1], frames.shape[2]
+    base = (views * (height * width))[:, None]
+    colours = _sample_packed(
+        frames.reshape(-1), base, width, size[..., 0], size[..., 1], xs, ys, interpolation
+    )
+    return colours, _inside(size, xs, ys)
+
+
 def _scatter_histograms(cells, weights, num_regions, num_cells):
     hist = jnp.zeros(num_regions * num_cells, weights.dtype)
     hist = hist.at[cells.reshape(-1)].add(weights.reshape(-1), mode="promise_in_bounds")

@@ -23,7 +23,7 @@ from hjm_jax.arm import appearance
 from hjm_jax.arm.projection import project
 from hjm_jax.data.calibration import Camera
 from hjm_jax.joints import Chain
-from hjm_jax.settings import REGION_JOINTS, Settings, Term
+from hjm_jax.settings import BACKGROUND, REGION_JOINTS, Settings, Term
 
 # References are sampled this many times more densely (per direction) than particles' regions.
 REFERENCE_DENSITY = 3
@@ -31,28 +31,135 @@ REFERENCE_DENSITY = 3
 Points = tuple[Float[Array, " samples"], Float[Array, " samples"], Float[Array, " samples"]]
 
 
-def patch_region(settings: Settings, uv: Float[Array, "1 2"], density: int = 1) -> Points:
-    """The square around a joint's projection."""
+class Geometry(NamedTuple):
+    """How large the limbs look: per view, each limb's apparent width at frame 0 (px) and
+    the joints' depths at frame 0 (mm), so regions can follow a limb's depth (traced)."""
+
+    widths: Float[Array, "views 2"]  # upper arm, forearm
+    depths0: Float[Array, "views 3"]  # shoulder, elbow, wrist
+
+
+def limb_of(term: Term) -> int:
+    """The limb whose width sizes a term's region: the limb ending at its lowest joint (the
+    upper arm for the shoulder)."""
+    return max(max(term.joints) - 1, 0)
+
+
+def patch_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """The seed's square around a joint's projection (fixed size, px)."""
+    del width
     return appearance.square_points(
         uv[0], side=settings.patch_size, n=settings.patch_samples * density
     )
 
 
-def limb_region(settings: Settings, uv: Float[Array, "2 2"], density: int = 1) -> Points:
-    """The limb rectangle from the parent's projection to the child's, ArmHeight wide."""
+def limb_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """The limb rectangle from the parent's projection to the child's, `limb_fill` of the
+    limb's width (the seed: ArmHeight)."""
     return appearance.rectangle_points(
         uv[0],
         uv[1],
-        height=settings.arm_height,
+        height=settings.limb_fill * width,
         n_along=settings.samples_along * density,
         n_across=settings.samples_across * density,
     )
 
 
-# Region samplers by name: (settings, (n, 2) projections of the term's joints, density)
-# -> sample points (xs, ys, kernel weights). `settings.REGION_JOINTS` gives each one's n.
-REGIONS = {"patch": patch_region, "limb": limb_region}
-assert REGIONS.keys() == REGION_JOINTS.keys()
+def disc_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """A disc around the joint's projection, `disc_scale` of its limb's width in radius: the
+    hand at the wrist, the elbow's junction at the elbow. Pins where the limb ends."""
+    radius = settings.disc_scale * width
+    xs, ys, w = appearance.square_points(
+        uv[0], side=2.0 * radius, n=settings.patch_samples * density
+    )
+    r2 = ((xs - uv[0, 0]) ** 2 + (ys - uv[0, 1]) ** 2) / jnp.maximum(radius * radius, 1e-6)
+    return xs, ys, jnp.where(r2 <= 1.0, w, 0.0)
+
+
+def _direction(uv):
+    """Unit vector from the parent's projection to the child's, and its normal."""
+    d = uv[1] - uv[0]
+    length = jnp.sqrt(jnp.sum(d * d) + 1e-12)
+    ok = length > 1e-3
+    along = jnp.where(ok, d / length, jnp.array([1.0, 0.0], d.dtype))
+    return along, jnp.stack([-along[1], along[0]])
+
+
+def beyond_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """The limb's continuation just past the child joint (`beyond` widths, starting half a
+    width out): it should not look like the limb, or the hypothesis is too short."""
+    along, _ = _direction(uv)
+    start = uv[1] + 0.5 * width * along
+    end = start + settings.beyond * width * along
+    n = max(settings.samples_along // 2, 2) * density
+    return appearance.rectangle_points(
+        start,
+        end,
+        height=settings.limb_fill * width,
+        n_along=n,
+        n_across=settings.samples_across * density,
+    )
+
+
+def bands_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """Two bands just outside the limb's long sides, along its middle: they should differ
+    from the limb (its surroundings), which pins the limb across its axis."""
+    along, normal = _direction(uv)
+    d = uv[1] - uv[0]
+    a, b = uv[0] + 0.1 * d, uv[0] + 0.9 * d
+    offset = (0.5 + settings.band_gap + 0.5 * settings.band_width) * width * normal
+    pts = []
+    for side in (-1.0, 1.0):
+        pts.append(
+            appearance.rectangle_points(
+                a + side * offset,
+                b + side * offset,
+                height=settings.band_width * width,
+                n_along=settings.samples_along * density,
+                n_across=max(settings.samples_across // 2, 1) * density,
+            )
+        )
+    return tuple(jnp.concatenate([p[i] for p in pts]) for i in range(3))
+
+
+def template_region(settings: Settings, uv, width, density: int = 1) -> Points:
+    """A square around the joint, `template_scale` limb widths on a side, compared sample
+    by sample with frame 0 (a spatial template, not a histogram): around the shoulder it
+    holds the torso's edge, the neck and what is behind, and pins the body in the image.
+    Its layout follows the region's size, so a body nearer the camera matches a larger
+    square (with `width_with_depth`)."""
+    del density  # compared point by point: the reference has the same samples
+    return appearance.square_points(
+        uv[0], side=settings.template_scale * width, n=settings.template_samples
+    )
+
+
+# Region samplers by name: (settings, (n, 2) projections of the term's joints, the limb's
+# apparent width px, density) -> sample points (xs, ys, kernel weights).
+REGIONS = {
+    "patch": patch_region,
+    "limb": limb_region,
+    "disc": disc_region,
+    "beyond": beyond_region,
+    "bands": bands_region,
+    "template": template_region,
+}
+TEMPLATES = ("template",)  # compared sample by sample, not by histogram
+HISTOGRAM_REGIONS = tuple(r for r in REGIONS if r not in TEMPLATES)
+
+
+def flexion_prior(settings: Settings, pose: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """Joint limits: how far (radians) the elbow flexes past the human range, 0 within it.
+    The forearm can never fold back through the upper arm."""
+    upper, fore = pose[1] - pose[0], pose[2] - pose[1]
+    cos = jnp.sum(upper * fore) / jnp.sqrt(jnp.sum(upper**2) * jnp.sum(fore**2) + 1e-9)
+    flexion = jnp.arccos(jnp.clip(cos, -1.0 + 1e-6, 1.0 - 1e-6))
+    return jax.nn.relu(flexion - jnp.deg2rad(settings.max_flexion))
+
+
+# Priors by name: (settings, arm pose) -> a penalty, no image.
+PRIORS = {"flexion": flexion_prior}
+assert (REGIONS.keys() | PRIORS.keys()) == REGION_JOINTS.keys()
 
 
 class Table(NamedTuple):
@@ -60,7 +167,11 @@ class Table(NamedTuple):
 
     terms: tuple[Term, ...]
     references: tuple[Term, ...]  # the distinct reference regions, sampled at frame 0
-    reference_of: tuple[int, ...]  # per term, its index in `references`
+    reference_of: tuple[int, ...]  # per term, its index in `references` (-1: the background)
+
+    @property
+    def uses_background(self) -> bool:
+        return any(i < 0 for i in self.reference_of)
 
     def of_factor(self, arm_joint: int) -> tuple[int, ...]:
         """Indices of the terms in the HJM factor of `arm_joint`."""
@@ -71,10 +182,13 @@ def term_table(settings: Settings, chain: Chain) -> Table:
     """The terms that enter some tracked joint's factor (a term of a fixed shoulder only
     scores a constant and is left out), with their references."""
     by_name = {t.name: t for t in settings.terms}
-    terms = tuple(t for t in settings.terms if set(t.factors) & set(chain.tracked))
+    terms = tuple(t for t in settings.terms if set(t.factors) & set(chain.tracked) and t.weight > 0)
     references: list[Term] = []
     reference_of = []
     for t in terms:
+        if t.reference == BACKGROUND:
+            reference_of.append(-1)
+            continue
         ref = by_name[t.reference] if t.reference else t
         if ref not in references:
             references.append(ref)
@@ -83,14 +197,20 @@ def term_table(settings: Settings, chain: Chain) -> Table:
 
 
 def _sample(
-    settings: Settings, terms: tuple[Term, ...], uv: Float[Array, "views joints 2"], density: int
+    settings: Settings,
+    terms: tuple[Term, ...],
+    uv: Float[Array, "views joints 2"],
+    widths: Float[Array, "views terms"],
+    density: int,
 ):
     """The view of each region (T*V,) and its samples (T*V, S), padded to one count.
     Regions are ordered term-major: region t*V + v is term t in view v."""
     num_views = uv.shape[0]
     per_term = [
-        jax.vmap(lambda p, t=t: REGIONS[t.region](settings, p[np.asarray(t.joints)], density))(uv)
-        for t in terms
+        jax.vmap(
+            lambda p, w, t=t: REGIONS[t.region](settings, p[np.asarray(t.joints)], w, density)
+        )(uv, widths[:, i])
+        for i, t in enumerate(terms)
     ]
     most = max(pts[0].shape[-1] for pts in per_term)
     xs, ys, ws = [], [], []
@@ -105,14 +225,62 @@ def _sample(
     return jnp.asarray(views), stack(xs), stack(ys), stack(ws)
 
 
-def _histograms(settings, frames, cameras, terms, pose, density, kind=None):
+def depths(cameras: Camera, pose: Float[Array, "joints 3"]) -> Float[Array, "views joints"]:
+    """Each joint's depth along each view's optical axis, mm."""
+    return jnp.einsum("vj,pj->vp", cameras.R[:, 2], pose) + cameras.t[:, 2][:, None]
+
+
+def region_widths(
+    settings: Settings,
+    terms: tuple[Term, ...],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    geometry: Geometry | None,
+) -> Float[Array, "views terms"]:
+    """The limb width (px) that sizes each term's region in each view: the seed's ArmHeight
+    without a geometry; else the frame-0 width, times z0 / z of the region's joints when
+    `width_with_depth` (a limb nearer the camera looks wider)."""
+    num_views = cameras.R.shape[0]
+    if geometry is None:
+        return jnp.full((num_views, len(terms)), settings.arm_height, jnp.float32)
+    z = depths(cameras, pose) if settings.width_with_depth else None
+    cols = []
+    for t in terms:
+        w = geometry.widths[:, limb_of(t)]
+        if z is not None:
+            j = np.asarray(t.joints)
+            z0 = jnp.mean(geometry.depths0[:, j], axis=1)
+            w = w * z0 / jnp.maximum(jnp.mean(z[:, j], axis=1), 1.0)
+        cols.append(w)
+    return jnp.stack(cols, axis=1)
+
+
+def _histograms(
+    settings, frames, cameras, terms, pose, density, geometry, kind=None, background=None
+):
     """(T, V, cells) histograms of the terms' regions for one arm pose, and (T, V)
-    visibility (every joint of the region in front of the camera)."""
+    visibility (every joint of the region in front of the camera). With `background`, also
+    the same regions' histograms there, both over the samples where the background model is
+    known (`KNOWN`)."""
     uv, visible = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
     kind = kind or settings.histogram
-    views, xs, ys, ws = _sample(settings, terms, uv, density)
+    widths = region_widths(settings, terms, cameras, pose, geometry)
+    views, xs, ys, ws = _sample(settings, terms, uv, widths, density)
     sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
-    hist = appearance.region_histograms(
+    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    shape = (len(terms), uv.shape[0], -1)
+    if background is not None:
+        words = appearance.region_words(background, sizes, views, xs, ys)
+        ws = jnp.where((words & KNOWN) == KNOWN, ws, 0.0)
+        bg = _region_histograms(settings, background, sizes, views, xs, ys, ws, kind)
+        fg = _region_histograms(settings, frames, sizes, views, xs, ys, ws, kind)
+        return fg.reshape(shape), bg.reshape(shape), seen
+    hist = _region_histograms(settings, frames, sizes, views, xs, ys, ws, kind)
+    return hist.reshape(shape), seen
+
+
+def _region_histograms(settings, frames, sizes, views, xs, ys, ws, kind):
+    return appearance.region_histograms(
         frames,
         sizes,
         views,
@@ -124,8 +292,59 @@ def _histograms(settings, frames, cameras, terms, pose, density, kind=None):
         bandwidth=settings.bandwidth,
         interpolation="bilinear" if kind == "soft" else settings.interpolation,
     )
-    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
-    return hist.reshape(len(terms), uv.shape[0], -1), seen
+
+
+def template_samples(settings: Settings, table: Table) -> int:
+    """Samples per template reference (1 when the table has no template)."""
+    has = any(t.region in TEMPLATES for t in table.references)
+    return settings.template_samples**2 if has else 1
+
+
+def reference_templates(
+    settings: Settings,
+    table: Table,
+    frames: UInt32[Array, "views height width"],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    geometry: Geometry | None = None,
+) -> Float[Array, "views references samples 3"]:
+    """Frame 0's colours at the samples of each template reference (zeros for the rest):
+    (V, R, S, 4), the last channel 1 where the sample was inside the view."""
+    num_views = cameras.R.shape[0]
+    size = template_samples(settings, table)
+    rows = [jnp.zeros((num_views, size, 4), jnp.float32)] * len(table.references)
+    for k, t in enumerate(table.references):
+        if t.region in TEMPLATES:
+            colours, inside = _template_colours(settings, frames, cameras, (t,), pose, geometry)
+            rows[k] = jnp.concatenate([colours[0], inside[0][..., None]], axis=-1)
+    return jnp.stack(rows, axis=1)
+
+
+def _template_colours(settings, frames, cameras, terms, pose, geometry):
+    """(T, V, S, 3) colours at the terms' template samples and (T, V, S) inside masks."""
+    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    widths = region_widths(settings, terms, cameras, pose, geometry)
+    views, xs, ys, _ = _sample(settings, terms, uv, widths, 1)
+    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    colours, inside = appearance.region_colours(frames, sizes, views, xs, ys)
+    shape = (len(terms), uv.shape[0], xs.shape[-1])
+    return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
+
+
+def template_similarity(
+    settings: Settings,
+    colours: Float[Array, "... samples 3"],
+    inside: Float[Array, "... samples"],
+    reference: Float[Array, "... samples 4"],
+    weights: Float[Array, " samples"],
+) -> Float[Array, "..."]:
+    """Mean over samples seen now and at frame 0 of exp(-|c - c0|^2 / (2 sigma^2)), kernel-
+    weighted; 0 when no sample is seen in both."""
+    d2 = jnp.sum((colours - reference[..., :3]) ** 2, axis=-1)
+    k = weights * inside * reference[..., 3]
+    match = jnp.exp(-0.5 * d2 / (settings.template_sigma**2))
+    total = jnp.sum(k, axis=-1)
+    return jnp.sum(k * match, axis=-1) / jnp.where(total > 0, total, 1.0)
 
 
 def reference_histograms(
@@ -134,11 +353,129 @@ def reference_histograms(
     frames: UInt32[Array, "views height width"],
     cameras: Camera,
     pose: Float[Array, "3 3"],
+    geometry: Geometry | None = None,
 ) -> Float[Array, "views references cells"]:
     """Reference histograms of the table's reference regions in every view, from frame 0
-    and its given pose, sampled `REFERENCE_DENSITY` times more densely."""
-    hist, _ = _histograms(settings, frames, cameras, table.references, pose, REFERENCE_DENSITY)
-    return jnp.swapaxes(hist, 0, 1)
+    and its given pose, sampled `REFERENCE_DENSITY` times more densely. (A prior's row is
+    unused.)"""
+    num_views = cameras.R.shape[0]
+    rows = [jnp.zeros((num_views, settings.num_bins), jnp.float32)] * len(table.references)
+    image = [
+        k
+        for k, t in enumerate(table.references)
+        if t.region in REGIONS and t.region not in TEMPLATES
+    ]
+    if image:
+        refs = tuple(table.references[k] for k in image)
+        hist, _ = _histograms(settings, frames, cameras, refs, pose, REFERENCE_DENSITY, geometry)
+
+        for n, k in enumerate(image):
+            rows[k] = hist[n]
+    return jnp.stack(rows, axis=1)
+
+
+# The background model marks the pixels it has seen free of the arm in the packed words' top
+# byte (which no histogram reads); samples elsewhere count in neither histogram of a term
+# against it.
+KNOWN = np.uint32(0xFF000000)
+COLOUR = np.uint32(0x00FFFFFF)
+
+
+def initial_background(
+    settings: Settings,
+    frames: UInt32[Array, "views height width"],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    geometry: Geometry,
+) -> UInt32[Array, "views height width"]:
+    """Frame 0 as the background model, unknown where the arm is (it hides what is behind)."""
+    return refresh_background(settings, frames & COLOUR, frames, cameras, pose, geometry)
+
+
+def arm_mask(
+    uv: Float[Array, "3 2"], margin: Float[Array, ""], height: int, width: int
+) -> Float[Array, "height width"]:
+    """Pixels within `margin` of the arm's projected bones (shoulder-elbow-wrist)."""
+    ys, xs = jnp.mgrid[0:height, 0:width].astype(jnp.float32)
+    near = jnp.zeros((height, width), bool)
+    for a, b in ((uv[0], uv[1]), (uv[1], uv[2])):
+        d = b - a
+        t = jnp.clip(((xs - a[0]) * d[0] + (ys - a[1]) * d[1]) / (jnp.sum(d * d) + 1e-6), 0, 1)
+        ex, ey = xs - (a[0] + t * d[0]), ys - (a[1] + t * d[1])
+        near = near | (ex * ex + ey * ey <= margin * margin)
+    return near
+
+
+def refresh_background(
+    settings: Settings,
+    background: UInt32[Array, "views height width"],
+    frames: UInt32[Array, "views height width"],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    geometry: Geometry,
+) -> UInt32[Array, "views height width"]:
+    """The background model with this frame's pixels wherever the estimated arm is not."""
+    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    margin = settings.background_margin * jnp.max(geometry.widths, axis=1) + 4.0
+    _, height, width = frames.shape
+    near = jax.vmap(lambda p, m: arm_mask(p, m, height, width))(uv, margin)
+    return jnp.where(near, background, frames | KNOWN)
+
+
+def measure_widths(
+    settings: Settings,
+    frames: UInt32[Array, "views height width"],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    bones_mm: Float[Array, " 2"],
+) -> Float[Array, "views 2"]:
+    """Each limb's apparent width (px) in each view at frame 0, read off the image.
+
+    Thin strips parallel to the limb's axis are compared (Bhattacharyya) with the strip on
+    the axis; the width is twice the first offset whose strips no longer look like the axis.
+    The result is kept within [0.6, 1.6] of an anthropometric prior (a third of the bone's
+    length, at the limb's depth), which it falls back to where the limb is too short in the
+    image to measure.
+    """
+    offsets = jnp.arange(1, 41, dtype=jnp.float32)  # px from the axis
+    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    z = depths(cameras, pose)
+    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    n_along = settings.samples_along * REFERENCE_DENSITY
+
+    def strips(image, size, a, b, off):
+        """Histogram of the two strips `off` px either side of the axis from a to b."""
+        _, normal = _direction(jnp.stack([a, b]))
+        pts = [
+            appearance.rectangle_points(
+                a + s * off * normal, b + s * off * normal, height=0.0, n_along=n_along, n_across=1
+            )
+            for s in (-1.0, 1.0)
+        ]
+        xs, ys, w = (jnp.concatenate([p[i] for p in pts]) for i in range(3))
+        return appearance.region_histogram(
+            image, size, xs, ys, w, bins=settings.bins, interpolation="nearest"
+        )
+
+    def edge(image, size, a, b):
+        """Twice the first offset whose strips stop looking like the axis (0: none does)."""
+        axis = strips(image, size, a, b, jnp.float32(0.5))
+        sims = jax.vmap(lambda o: appearance.bhattacharyya(strips(image, size, a, b, o), axis))(
+            offsets
+        )
+        below = sims < settings.width_edge
+        return jnp.where(jnp.any(below), 2.0 * offsets[jnp.argmax(below)], 0.0)
+
+    out = []
+    for limb in (0, 1):
+        a, b = uv[:, limb], uv[:, limb + 1]
+        at = jnp.maximum(0.5 * (z[:, limb] + z[:, limb + 1]), 1.0)
+        prior = bones_mm[limb] / 3.0 * cameras.K[:, 0, 0] / at
+        measured = jax.vmap(edge)(frames, sizes, a, b)
+        length = jnp.linalg.norm(b - a, axis=-1)
+        ok = (measured > 0) & (length > 2.0 * prior)
+        out.append(jnp.where(ok, jnp.clip(measured, 0.6 * prior, 1.6 * prior), prior))
+    return jnp.stack(out, axis=1)
 
 
 def term_scores(
@@ -151,14 +488,45 @@ def term_scores(
     view_weights: Float[Array, " views"],
     pose: Float[Array, "3 3"],
     kind: str | None = None,
+    geometry: Geometry | None = None,
+    background: UInt32[Array, "views height width"] | None = None,
+    template_references: Float[Array, "views references samples 4"] | None = None,
 ) -> Float[Array, " terms"]:
     """Per term of `which`: the view-weighted sum of its similarities (0 in a view where the
-    region's joints are not visible), for one arm pose."""
-    terms = tuple(table.terms[i] for i in which)
-    hist, seen = _histograms(settings, frames, cameras, terms, pose, 1, kind)
-    refs = jnp.swapaxes(references[:, np.asarray([table.reference_of[i] for i in which])], 0, 1)
-    sim = jnp.where(seen, appearance.bhattacharyya(hist, refs), 0.0)
-    return jnp.sum(sim * view_weights, axis=-1)
+    region's joints are not visible), or a prior's penalty, for one arm pose. A term
+    against the background compares its region in `frames` with the same region in
+    `background`."""
+    histogram = [i for i in which if table.terms[i].region in HISTOGRAM_REGIONS]
+    image = [i for i in histogram if table.reference_of[i] >= 0]
+    against = [i for i in histogram if table.reference_of[i] < 0]
+    templates = [i for i in which if table.terms[i].region in TEMPLATES]
+    out = {}
+    if templates:
+        terms = tuple(table.terms[i] for i in templates)
+        colours, inside = _template_colours(settings, frames, cameras, terms, pose, geometry)
+        refs = jnp.swapaxes(
+            template_references[:, np.asarray([table.reference_of[i] for i in templates])], 0, 1
+        )
+        _, _, kernel = appearance.square_points(jnp.zeros(2), side=1.0, n=settings.template_samples)
+        sim = template_similarity(settings, colours, inside, refs, kernel)
+        out.update(zip(templates, jnp.sum(sim * view_weights, axis=-1), strict=True))
+    if image:
+        terms = tuple(table.terms[i] for i in image)
+        hist, seen = _histograms(settings, frames, cameras, terms, pose, 1, geometry, kind)
+        refs = jnp.swapaxes(references[:, np.asarray([table.reference_of[i] for i in image])], 0, 1)
+        sim = jnp.where(seen, appearance.bhattacharyya(hist, refs), 0.0)
+        out.update(zip(image, jnp.sum(sim * view_weights, axis=-1), strict=True))
+    if against:
+        terms = tuple(table.terms[i] for i in against)
+        hist, bg, seen = _histograms(
+            settings, frames, cameras, terms, pose, 1, geometry, kind, background
+        )
+        sim = jnp.where(seen, appearance.bhattacharyya(hist, bg), 0.0)
+        out.update(zip(against, jnp.sum(sim * view_weights, axis=-1), strict=True))
+    for i in which:
+        if i not in out:
+            out[i] = PRIORS[table.terms[i].region](settings, pose)
+    return jnp.stack([out[i] for i in which])
 
 
 def fold(

@@ -12,13 +12,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float, PRNGKeyArray, UInt32
+from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
 
-from hjm_jax.arm import likelihood
+from hjm_jax.arm import likelihood, seeding
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.data.calibration import Camera
-from hjm_jax.filters.base import Scored
+from hjm_jax.filters.base import Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
 from hjm_jax.settings import Settings
 
@@ -31,9 +31,13 @@ class Scene(NamedTuple):
     Attributes:
         cameras: the views, stacked (arrays with a leading view axis V).
         references: (V, R, bins^3) reference histograms of the term table's reference regions.
+        templates: (V, R, S, 4) frame 0's colours (and inside flags) at the samples of the
+            table's template references.
         bones: (2,) upper-arm and forearm lengths, mm.
         shoulder: (3,) the initial shoulder, the fixed root of `root="fixed"`.
         root_scale: (3, 3) square root of a tracked shoulder's proposal covariance.
+        geometry: the limbs' apparent widths and depths at frame 0, which size the regions.
+        background: frame 0, where the background model starts (only when a term uses it).
         view_weights: (V,) each view's weight in the likelihood.
         likelihood_scale: the likelihood's inverse temperature (`Settings.likelihood_scale`).
         lost_similarity: a joint is lost below this best similarity.
@@ -41,9 +45,12 @@ class Scene(NamedTuple):
 
     cameras: Camera
     references: Float[Array, "views references cells"]
+    templates: Float[Array, "views references samples 4"]
     bones: Float[Array, " 2"]
     shoulder: Float[Array, " 3"]
     root_scale: Float[Array, "3 3"]
+    geometry: likelihood.Geometry
+    background: Frames  # frame 0, the background model's start ((V, 1, 1) when unused)
     view_weights: Float[Array, " views"]
     likelihood_scale: Float[Array, ""]
     lost_similarity: Float[Array, ""]
@@ -61,12 +68,27 @@ def make_scene(
     """The scene of a sequence: references from frame 0 and its given pose, bone lengths,
     the proposal shape, and the traced settings."""
     table = likelihood.term_table(settings, chain)
+    bones = jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1)
+    if settings.measure_width:
+        widths = likelihood.measure_widths(settings, frame0, cameras, pose, bones)
+    else:
+        widths = jnp.full((cameras.R.shape[0], 2), settings.arm_height, jnp.float32)
+    geometry = likelihood.Geometry(widths, likelihood.depths(cameras, pose))
     return Scene(
         cameras=cameras,
-        references=likelihood.reference_histograms(settings, table, frame0, cameras, pose),
-        bones=jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1),
+        references=likelihood.reference_histograms(
+            settings, table, frame0, cameras, pose, geometry
+        ),
+        templates=likelihood.reference_templates(settings, table, frame0, cameras, pose, geometry),
+        bones=bones,
         shoulder=pose[0],
         root_scale=root_scale_tril(settings, cameras.R[0]),
+        geometry=geometry,
+        background=(
+            likelihood.initial_background(settings, frame0, cameras, pose, geometry)
+            if table.uses_background
+            else jnp.zeros_like(frame0[:, :1, :1])
+        ),
         view_weights=view_weights,
         likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
         lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
@@ -88,6 +110,15 @@ def root_scale_tril(
     return camera_rotation.T * std[None, :]
 
 
+class ArmState(NamedTuple):
+    """What the arm model carries from frame to frame: the velocity model, and the
+    background model with the frames since its last refresh."""
+
+    velocity: VelocityState
+    background: Frames
+    age: Int[Array, ""]
+
+
 class ArmModel:
     """The arm as a `ChainModel` over `chain`'s tracked joints, reading `scene`.
 
@@ -105,10 +136,30 @@ class ArmModel:
 
     # Dynamics.
 
-    def init_dynamics(self, estimates: Float[Array, "joints 3"]) -> VelocityState:
-        return init_velocity(estimates, self.settings.ar_history)
+    def init_dynamics(self, estimates: Float[Array, "joints 3"]) -> ArmState:
+        return ArmState(
+            init_velocity(estimates, self.settings.ar_history),
+            self.scene.background,
+            jnp.zeros((), jnp.int32),
+        )
 
-    def update_dynamics(self, dynamics: VelocityState, estimates, lost) -> VelocityState:
+    def update_dynamics(self, state: ArmState, estimates, lost, obs) -> ArmState:
+        velocity = self._update_velocity(state.velocity, estimates, lost)
+        if not self.table.uses_background:
+            return state._replace(velocity=velocity)
+        age = state.age + 1
+        refresh = age >= self.settings.background_every
+        pose = self._arm_pose(estimates)
+        background = lax.cond(
+            refresh,
+            lambda: likelihood.refresh_background(
+                self.settings, state.background, obs, self.scene.cameras, pose, self.scene.geometry
+            ),
+            lambda: state.background,
+        )
+        return ArmState(velocity, background, jnp.where(refresh, 0, age))
+
+    def _update_velocity(self, dynamics: VelocityState, estimates, lost) -> VelocityState:
         s = self.settings
         new = update_velocity(
             dynamics,
@@ -126,9 +177,9 @@ class ArmModel:
             mean=jnp.where(lost[:, None], 0.0, new.mean),
         )
 
-    def _relative_mean(self, dynamics: VelocityState, j: int) -> Float[Array, " 3"]:
+    def _relative_mean(self, state: ArmState, j: int) -> Float[Array, " 3"]:
         """Joint j's predicted velocity relative to its parent (depth damped in one view)."""
-        mean = dynamics.mean[j]
+        mean = state.velocity.mean[j]
         axis = self.scene.cameras.R[0, 2]
         return mean - (1.0 - self.depth_gain) * (mean @ axis) * axis
 
@@ -151,6 +202,41 @@ class ArmModel:
         radius = self.scene.bones[arm_joint - 1]
         return jax.vmap(sphere_project, in_axes=(0, 0, None))(x, parent_now, radius)
 
+    def propose(self, key, j, means, parent_now, spread, current, dynamics, obs):
+        """The first layer's draw: `perturb` for most particles and, for the joint of
+        `image_term`, a share `image_fraction` drawn from the image (`seeding`), with every
+        particle's log(prior / proposal) under the mixture of the two."""
+        s = self.settings
+        x = self.perturb(key, j, means, parent_now, spread)
+        zeros = jnp.zeros(x.shape[0], x.dtype)
+        image = self._image_term()
+        arm_joint = self.chain.tracked[j]
+        num = int(round(s.image_fraction * x.shape[0]))
+        if image is None or arm_joint != max(image[1].joints) or num == 0 or arm_joint == 0:
+            return x, zeros
+        index, term = image
+        cam = jax.tree.map(lambda a: a[0], self.scene.cameras)
+        reference = self.scene.references[0, self.table.reference_of[index]]
+        centre = parent_now[0] if parent_now is not None else self.scene.shoulder
+        radius = self.scene.bones[arm_joint - 1]
+        win = seeding.window(s, cam, obs[0], reference, centre, radius)
+        drawn = seeding.draw(jax.random.fold_in(key, 1), cam, win, centre, radius, num)
+        usable = jnp.any(jnp.isfinite(win.log_prob))
+        mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
+        variance = jnp.mean(jnp.asarray(s.sigma, jnp.float32)) * spread * spread
+        log_p = seeding.log_dynamics_density(mixed, means, centre, radius, variance)
+        log_g = seeding.log_density(cam, win, centre, mixed)
+        r = s.image_fraction
+        log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
+        return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)
+
+    def _image_term(self):
+        """(index, term) in the table of `Settings.image_term`, None when it is not there."""
+        for i, t in enumerate(self.table.terms):
+            if t.name == self.settings.image_term and self.table.reference_of[i] >= 0:
+                return i, t
+        return None
+
     # Likelihood.
 
     def _arm_pose(self, tracked: Float[Array, "joints 3"]) -> Float[Array, "3 3"]:
@@ -167,11 +253,12 @@ class ArmModel:
         for child in range(arm_joint + 1, reach + 1):
             parent = ARM_PARENTS[child]
             c, p = self.chain.index(child), self.chain.index(parent)
-            moved = dynamics.previous[c] + (rows[parent] - dynamics.previous[p]) + dynamics.mean[c]
+            v = dynamics.velocity
+            moved = v.previous[c] + (rows[parent] - v.previous[p]) + v.mean[c]
             rows[child] = sphere_project(moved, rows[parent], self.scene.bones[child - 1])
         return jnp.stack(rows)
 
-    def _scores(self, which, pose, obs, kind=None):
+    def _scores(self, which, pose, obs, background, kind=None):
         s = self.scene
         return likelihood.term_scores(
             self.settings,
@@ -183,6 +270,9 @@ class ArmModel:
             s.view_weights,
             pose,
             kind,
+            s.geometry,
+            background,
+            s.templates,
         )
 
     def _fold(self, which, scores) -> Scored:
@@ -198,15 +288,16 @@ class ArmModel:
         reach = max(max(self.table.terms[i].joints) for i in which)
 
         def one(point):
-            return self._scores(
-                which, self._pose_for(arm_joint, point, current, dynamics, reach), obs
-            )
+            pose = self._pose_for(arm_joint, point, current, dynamics, reach)
+            return self._scores(which, pose, obs, dynamics.background)
 
         return self._fold(which, jax.vmap(one)(x))
 
     def score_chain(self, x, dynamics, obs) -> Scored:
         which = tuple(range(len(self.table.terms)))
-        one = lambda pose: self._scores(which, self._arm_pose(pose), obs)  # noqa: E731
+        one = lambda pose: self._scores(  # noqa: E731
+            which, self._arm_pose(pose), obs, dynamics.background
+        )
         if x.shape[0] <= self.settings.block_size:
             scores = jax.vmap(one)(x)
         else:  # bound the memory of N^K particles' samples and histograms
@@ -215,12 +306,17 @@ class ArmModel:
 
     # Estimates.
 
-    def estimate(self, j, mean, parent_estimate):
+    def estimate(self, j, log_weights, x, parent_estimate):
+        s = self.settings
+        if s.estimator == "mode":
+            point = weighted_mode(log_weights, x, s.mode_bandwidth, s.mode_steps)
+        else:
+            point = weighted_mean(log_weights, x)
         arm_joint = self.chain.tracked[j]
-        if arm_joint == 0 or not self.settings.project_estimate:
-            return mean
+        if arm_joint == 0 or not s.project_estimate:
+            return point
         centre = self.scene.shoulder if parent_estimate is None else parent_estimate
-        return sphere_project(mean, centre, self.scene.bones[arm_joint - 1])
+        return sphere_project(point, centre, self.scene.bones[arm_joint - 1])
 
     def refine(self, j, estimate, current, dynamics, obs):
         del j, current, dynamics, obs  # no refinement step yet: the estimate stands

@@ -46,10 +46,11 @@ class ChainModel(Protocol):
     lost_similarity: Float[Array, ""]  # a best similarity below this flags the joint lost
 
     def init_dynamics(self, estimates: Float[Array, "joints dim"]) -> Any:
-        """Dynamics state at frame 0."""
+        """The model's carried state at frame 0 (its dynamics, and any appearance model)."""
 
-    def update_dynamics(self, dynamics: Any, estimates: Array, lost: Array) -> Any:
-        """Dynamics state after a frame, from its estimates (K, D) and lost flags (K,)."""
+    def update_dynamics(self, dynamics: Any, estimates: Array, lost: Array, obs: Any) -> Any:
+        """The carried state after a frame, from its estimates (K, D), lost flags (K,) and
+        the frame itself."""
 
     def predict(
         self, j: int, x, parent_prev, parent_now, dynamics
@@ -60,14 +61,23 @@ class ChainModel(Protocol):
         """Random part of the proposal: noise scaled by `spread` (>= 1 widens it), then any
         constraint (the bone-length sphere). Annealed layers perturb again with less."""
 
+    def propose(
+        self, key: PRNGKeyArray, j: int, means, parent_now, spread, current, dynamics, obs
+    ) -> tuple[Array, Float[Array, " particles"]]:
+        """The first draw of joint j's particles around their predictions `means`, and each
+        particle's log(prior / proposal) density ratio (zeros when the draw is `perturb`'s:
+        a proposal that looks at the image must correct for it)."""
+
     def score(self, j: int, x, current, dynamics, obs) -> Scored:
         """Joint j's factor given its parent, eqs. (4)-(6)."""
 
     def score_chain(self, x: Float[Array, "particles joints dim"], dynamics, obs) -> Scored:
         """The whole chain's likelihood, for the naive filter."""
 
-    def estimate(self, j: int, mean: Float[Array, " dim"], parent_estimate) -> Array:
-        """Joint j's estimate from its weighted mean, eq. (10)."""
+    def estimate(
+        self, j: int, log_weights: Float[Array, " particles"], x, parent_estimate
+    ) -> Array:
+        """Joint j's estimate from its weighted particles (eq. 10 is their weighted mean)."""
 
     def refine(self, j: int, estimate, current, dynamics, obs) -> Array:
         """A step after the estimate that sees the frame (identity when off)."""
@@ -199,6 +209,47 @@ def weighted_mean(
 ) -> Float[Array, ...]:
     """Eq. (7)/(10): sum_k w_k x_k."""
     return jnp.tensordot(jnp.exp(log_weights), particles, axes=1)
+
+
+def tempering_exponent(
+    log_likelihood: Float[Array, " particles"], target_ess: float, iterations: int = 12
+) -> Float[Array, ""]:
+    """The largest beta in (0, 1] whose weights exp(beta * ll) keep an effective sample size
+    of at least `target_ess` (a fraction of N), by bisection: the adaptive schedule of
+    tempered SMC, each annealed layer as sharp as the particles allow."""
+    ll = safe_log_likelihood(log_likelihood)
+    n = ll.shape[0]
+
+    def ess(beta):
+        logw = beta * (ll - jnp.max(ll))
+        return effective_sample_size(logw - jax.nn.logsumexp(logw)) / n
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        ok = ess(mid) >= target_ess
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo, _ = lax.fori_loop(0, iterations, halve, (jnp.zeros((), ll.dtype), jnp.ones((), ll.dtype)))
+    return jnp.where(ess(jnp.ones((), ll.dtype)) >= target_ess, 1.0, jnp.maximum(lo, 1e-4))
+
+
+def weighted_mode(
+    log_weights: Float[Array, " particles"],
+    particles: Float[Array, "particles dim"],
+    bandwidth: float,
+    steps: int,
+) -> Float[Array, " dim"]:
+    """The dominant mode of a weighted cloud: `steps` of weighted mean shift with a Gaussian
+    kernel of std `bandwidth`, from the heaviest particle. Where the cloud has two branches
+    (a limb and its mirror image in depth) this stays on the heavier one; eq. (10)'s mean
+    would land between them."""
+    x = particles[jnp.argmax(log_weights)]
+    for _ in range(steps):
+        d2 = jnp.sum((particles - x) ** 2, axis=-1)
+        logk = log_weights - 0.5 * d2 / (bandwidth * bandwidth)
+        x = weighted_mean(logk - jax.nn.logsumexp(logk), particles)
+    return x
 
 
 def scan_frames(

@@ -7,19 +7,21 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from hjm_jax.filters.base import (
     ChainModel,
     Filter,
     FilterState,
+    Scored,
     StepInfo,
     best_of,
     initial_state,
     resample_particles,
     reweight,
+    tempering_exponent,
     trusted_weights,
     update_spread,
-    weighted_mean,
 )
 from hjm_jax.settings import Recovery
 
@@ -31,12 +33,21 @@ def make_hjm_filter(
     resampler: str = "systematic",
     resample_threshold: float = 1.0,
     recovery: Recovery | None = None,
+    layers: int = 1,
+    layer_shrink: float = 0.5,
+    layer_ess: float = 0.5,
 ) -> Filter:
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
     The joints are unrolled at trace time, top-down; each frame they are resampled,
     propagated, weighted, estimated and refined one after another, so a child sees its
     parent's estimate of the same frame (eq. 3).
+
+    With `layers` > 1 each joint's search is annealed (Deutscher et al.'s annealed particle
+    filter): after the proposal, `layers - 1` rounds weight the particles by a softened
+    likelihood p^beta (beta the largest keeping an ESS of `layer_ess` N, as adaptive
+    tempering chooses it), resample them and perturb them again with noise shrunk by
+    `layer_shrink` per round; the last round weights by p itself.
     """
     parents = model.parents
     num_joints = len(parents)
@@ -51,6 +62,32 @@ def make_hjm_filter(
             (num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype
         )
         return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
+
+    def _anneal(model, j, x, base, correction, parent_now, current, state, obs, layer_keys):
+        """Score, then `layers - 1` annealed layers (soften, resample, perturb with less
+        noise, score again), as one loop whose body holds the factor once (it compiles
+        once): on the first pass the move is skipped."""
+
+        def body(layer, carry):
+            x, base, scored, correction = carry
+            select_key, move_key = jax.random.split(layer_keys[layer])
+            beta = tempering_exponent(scored.log_likelihood, layer_ess)
+            soft, _, _ = reweight(base, beta * scored.log_likelihood + correction)
+            moved, uniform = resample_particles(
+                select_key, x, soft, resampler=resampler, threshold=float("inf")
+            )
+            spread = state.spread[j] * jnp.power(layer_shrink, layer.astype(x.dtype))
+            moved = model.perturb(move_key, j, moved, parent_now, spread)
+            first = layer == 0
+            x = jnp.where(first, x, moved)
+            base = jnp.where(first, base, uniform)
+            correction = jnp.where(first, correction, 0.0)
+            scored = model.score(j, x, current, state.dynamics, obs)
+            return x, base, scored, correction
+
+        n = x.shape[0]
+        blank = Scored(jnp.zeros(n, x.dtype), jnp.zeros(n, x.dtype))
+        return lax.fori_loop(0, layers, body, (x, base, blank, correction))
 
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
@@ -73,14 +110,23 @@ def make_hjm_filter(
             else:
                 parent_prev = parent_now = None
             x = model.predict(j, x, parent_prev, parent_now, state.dynamics)
-            x = model.perturb(propose_key, j, x, parent_now, state.spread[j])
-            scored = model.score(j, x, current, state.dynamics, obs)
-            ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
-            logw, log_ev, ess_j = reweight(base, ll)
-            logw = trusted_weights(lost_j, base, logw)
-            est = model.estimate(
-                j, weighted_mean(logw, x), current[parent] if parent >= 0 else None
+            # One layer keeps the seed's key stream: its tracks are unchanged by annealing's code.
+            layer_keys = (
+                [propose_key] if layers == 1 else jnp.asarray(jax.random.split(propose_key, layers))
             )
+            x, correction = model.propose(
+                layer_keys[0], j, x, parent_now, state.spread[j], current, state.dynamics, obs
+            )
+            if layers == 1:
+                scored = model.score(j, x, current, state.dynamics, obs)
+            else:
+                x, base, scored, correction = _anneal(
+                    model, j, x, base, correction, parent_now, current, state, obs, layer_keys
+                )
+            ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
+            logw, log_ev, ess_j = reweight(base, ll + correction)
+            logw = trusted_weights(lost_j, base, logw)
+            est = model.estimate(j, logw, x, current[parent] if parent >= 0 else None)
             est = model.refine(j, est, current, state.dynamics, obs)
             current = current.at[j].set(est)
             for out, value in zip(
@@ -95,7 +141,7 @@ def make_hjm_filter(
             particles=jnp.stack(particles),
             log_weights=jnp.stack(log_weights),
             estimates=current,
-            dynamics=model.update_dynamics(state.dynamics, current, lost),
+            dynamics=model.update_dynamics(state.dynamics, current, lost, obs),
             spread=spread,
             lost_run=lost_run,
         )

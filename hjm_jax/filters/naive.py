@@ -21,7 +21,6 @@ from hjm_jax.filters.base import (
     reweight,
     trusted_weights,
     update_spread,
-    weighted_mean,
 )
 from hjm_jax.settings import Recovery
 
@@ -67,17 +66,16 @@ def make_naive_filter(
         # One particle set: the whole arm is lost or found together.
         logw = trusted_weights(lost_all, base, logw)
         lost = jnp.full((num_joints,), lost_all)
-        means = weighted_mean(logw, x)
         current = state.estimates
         for j, parent in enumerate(parents):
-            est = model.estimate(j, means[j], current[parent] if parent >= 0 else None)
+            est = model.estimate(j, logw, x[:, j], current[parent] if parent >= 0 else None)
             current = current.at[j].set(model.refine(j, est, current, state.dynamics, obs))
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
             log_weights=logw,
             estimates=current,
-            dynamics=model.update_dynamics(state.dynamics, current, lost),
+            dynamics=model.update_dynamics(state.dynamics, current, lost, obs),
             spread=spread,
             lost_run=lost_run,
         )

@@ -1,4 +1,4 @@
-"""The jitted programs: start a sequence, run a chunk of frames, and their sharded forms.
+"""The jitted programs: start a sequence and run a chunk of frames (on any one device).
 
 Pure functions of arrays: no files, no OpenCV, no host threads. `Static` holds what shapes the
 program (settings without their traced fields, method, chain, particles); everything that
@@ -8,7 +8,6 @@ weights, the traced settings — is an argument, so such sequences share one com
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -38,17 +37,20 @@ def make_filter(scene: Scene, static: Static) -> Filter:
     """The HJM or the naive filter over the arm model of `scene`."""
     model = ArmModel(scene, static.settings, static.chain)
     s = static.settings
-    if static.method == "hjm":
-        make, n = make_hjm_filter, static.num_particles
-    else:
-        make, n = make_naive_filter, static.num_particles ** len(static.chain.tracked)
-    return make(
-        model,
-        num_particles=n,
-        resampler=s.resampler,
-        resample_threshold=s.resample_threshold,
-        recovery=s.recovery,
+    common = dict(
+        resampler=s.resampler, resample_threshold=s.resample_threshold, recovery=s.recovery
     )
+    if static.method == "hjm":
+        return make_hjm_filter(
+            model,
+            num_particles=static.num_particles,
+            layers=s.layers,
+            layer_shrink=s.layer_shrink,
+            layer_ess=s.layer_ess,
+            **common,
+        )
+    n = static.num_particles ** len(static.chain.tracked)
+    return make_naive_filter(model, num_particles=n, **common)
 
 
 def start(
@@ -84,29 +86,3 @@ def run_chunk(
 
 start_jit = jax.jit(start, static_argnames="static")
 run_chunk_jit = jax.jit(run_chunk, static_argnames="static", donate_argnames="state")
-
-
-def mesh():
-    """All local devices along one "batch" axis."""
-    from jax.sharding import Mesh
-
-    return Mesh(np.array(jax.local_devices()), ("batch",))
-
-
-# Over several devices, each device runs the single-sequence program on its own sequence
-# (`shard_map`), rather than one `vmap`ped program over the batch: a vmapped program
-# reduces over particles in another order, and a particle filter amplifies last-bit
-# differences into different random paths (measured: tracks 10-60 mm apart at batch 8).
-@functools.partial(jax.jit, static_argnames="static", donate_argnames="state")
-def run_chunk_sharded(key, state, frames, frame_indices, valid, scene, *, static: Static):
-    """`run_chunk` over a leading batch axis of sequences, one per local device."""
-    from jax.sharding import PartitionSpec
-
-    def per_device(*args):
-        one = jax.tree.map(lambda a: a[0], args)
-        return jax.tree.map(lambda a: a[None], run_chunk(*one, static=static))
-
-    spec = PartitionSpec("batch")
-    return jax.shard_map(per_device, mesh=mesh(), in_specs=spec, out_specs=spec)(
-        key, state, frames, frame_indices, valid, scene
-    )

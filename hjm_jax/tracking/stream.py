@@ -49,43 +49,48 @@ class _OneDevice:
 
 
 class _Sharded:
-    """One sequence per local device: the batch axis on a device mesh."""
+    """One sequence per local device, each through the single-sequence programs placed on
+    its device (dispatched asynchronously, so the devices run together). The same compiled
+    program on every device gives every sequence the numbers it gets alone, bit for bit:
+    one program over a device mesh fuses and rounds differently, and a particle filter
+    amplifies last-bit differences into different random paths."""
 
     def __init__(self):
-        from jax.sharding import NamedSharding, PartitionSpec
-
-        self.sharding = NamedSharding(programs.mesh(), PartitionSpec("batch"))
-
-    def place(self, x):
-        return jax.device_put(x, self.sharding)
+        self.devices = jax.local_devices()
 
     def start(self, frame0, cameras, poses, weights, traced, key, static):
-        # Each sequence starts through the single-sequence program (references, initial
-        # state), so its scene is bit-identical to tracking it alone; the chunks are mapped.
-        starts = [
-            programs.start_jit(
-                jax.device_put(frame0[b, 0]),
-                cameras[b],
-                poses[b],
-                weights[b],
-                traced,
+        scenes, states = [], []
+        for b, device in enumerate(self.devices[: len(cameras)]):
+            put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
+            scene, state = programs.start_jit(
+                put(frame0[b, 0]),
+                put(cameras[b]),
+                put(poses[b]),
+                put(weights[b]),
+                put(traced),
                 static=static,
             )
-            for b in range(len(cameras))
-        ]
-        scene, state = jax.tree.map(lambda *a: self.place(jnp.stack(a)), *starts)
-        return scene, state, self.place(jnp.stack([key] * len(cameras)))
+            scenes.append(scene)
+            states.append(state)
+        keys = [jax.device_put(key, d) for d in self.devices[: len(cameras)]]
+        return scenes, states, keys
 
-    def run(self, key, state, frames, ts, valid, scene, static):
-        return programs.run_chunk_sharded(
-            key,
-            state,
-            self.place(frames),
-            self.place(ts),
-            self.place(valid),
-            scene,
-            static=static,
-        )
+    def run(self, keys, states, frames, ts, valid, scenes, static):
+        new_states, outs = [], []
+        for b, device in enumerate(self.devices[: len(states)]):
+            put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
+            state, out = programs.run_chunk_jit(
+                keys[b],
+                states[b],
+                put(frames[b]),
+                put(ts[b]),
+                put(valid[b]),
+                scenes[b],
+                static=static,
+            )
+            new_states.append(state)
+            outs.append(out)
+        return new_states, outs
 
 
 def drive(
@@ -155,7 +160,10 @@ def drive(
 
     def collect(pending):
         n, out = pending
-        est, info = jax.device_get(out)
+        got = jax.device_get(out)
+        if isinstance(got, list):  # one result per device: stack the batch axis
+            got = jax.tree.map(lambda *a: np.stack(a), *got)
+        est, info = got
         estimates.append(est)
         infos.append(info)
         if progress:

@@ -1,0 +1,87 @@
+"""Tuning material shared by the accuracy benchmarks: rendered sequences under the conditions
+of real recordings, and the errors every table reports.
+
+A suite is every built-in motion class x several seeds x one or three views, rendered by
+`hjm synth --realistic` (a small subject 3-5 m away, plain clothing, a real photograph behind,
+an occluder in some sequences, cameras with skew and distortion). Each seed draws its own
+motion, look, photograph crop and camera placement. Rendered once into a cache folder.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+import hjm_jax as hjm
+from hjm_jax.data.calibration import project_points
+from hjm_jax.scenes.motions import built_in
+from hjm_jax.scenes.synth import synthesise
+
+MOTIONS = ("gesture", "reach", "throw", "box", "walk")
+JOINTS = ("shoulder", "elbow", "wrist")
+
+
+def folder_name(motion: str, seed: int, views: int) -> str:
+    return f"{motion}-s{seed}-v{views}"
+
+
+def render(root: Path, motion: str, seed: int, views: int, frames: int) -> Path:
+    """One realistic sequence (cached: rendered only if its folder is missing)."""
+    out = root / folder_name(motion, seed, views)
+    if (out / "truth.csv").is_file():
+        return out
+    points = built_in(motion, frames, 60.0, seed)
+    synthesise(
+        points,
+        out,
+        views=views,
+        seed=1000 + seed,
+        background="photo",
+        distance=(3000.0, 5000.0),
+        clothing="plain",
+        occluders=int(seed % 2),  # every other seed has a pole or bar in front
+    )
+    return out
+
+
+def build(
+    root: Path, motions=MOTIONS, seeds=(0, 1), views=(1,), frames: int = 180, quiet=False
+) -> list[Path]:
+    """Render (or find cached) every sequence of the suite."""
+    root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    out = [render(root, m, s, v, frames) for v in views for m in motions for s in seeds]
+    if not quiet:
+        print(f"suite: {len(out)} sequences in {root} ({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def errors(joints: np.ndarray, seq) -> dict:
+    """Mean image error (px, view 0) and mean 3D error (mm) per joint over frames 1..T-1,
+    and the per-axis Mean/Std (eqs. 14-15) in the first camera's frame."""
+    truth = seq.truth
+    cam = seq.cameras[0]
+    est, ref = joints[1:], truth[1:]
+    px_est, _ = project_points(cam, est)
+    px_ref, _ = project_points(cam, ref)
+    px = np.linalg.norm(px_est - px_ref, axis=-1).mean(0)
+    mm = np.linalg.norm(est - ref, axis=-1).mean(0)
+    result = hjm.evaluate(joints, truth, cam)
+    names = list(result["camera"])
+    axes = {j: result["camera"][n] for j, n in zip(JOINTS, names, strict=True)}
+    return {
+        "px": dict(zip(JOINTS, px.tolist(), strict=True)),
+        "mm": dict(zip(JOINTS, mm.tolist(), strict=True)),
+        "axes": axes,
+    }
+
+
+def hold(seq) -> np.ndarray:
+    """The do-nothing track: the initial pose held."""
+    return np.broadcast_to(seq.truth[:1], seq.truth.shape).copy()
+
+
+def motion_of(path: Path) -> str:
+    return path.name.split("-")[0]

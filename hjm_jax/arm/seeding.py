@@ -1,0 +1,194 @@
+"""Image-driven proposals (Isard and Blake's ICONDENSATION): particles drawn where the image
+says a joint may be, lifted onto its bone-length sphere, with the density of the draw.
+
+Where the velocity model cannot follow (a jab, a throw, a limb lost a few frames ago), the
+hand's colour still shows where the wrist is. A grid of cells over the image window the
+joint can reach (its bone's length around the parent's projection) is scored by the
+back-projection of a reference histogram; cells are drawn by their scores, a pixel uniformly
+inside each, and the pixel's ray is met with the sphere around the parent: it meets it at two
+depths and both are kept (one at random per particle), which is how one view can still choose
+between a limb and its mirror image later.
+
+The density of the draw, `log_density`, is known for any point on the sphere, so the filter
+can weight every particle by prior / proposal (a mixture of the dynamics and this) and stay
+a proper importance sampler. Written for one view (the first) and one joint.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray, UInt32
+
+from hjm_jax.arm import appearance
+from hjm_jax.arm.projection import project
+from hjm_jax.data.calibration import Camera
+
+
+class Window(NamedTuple):
+    """The grid of cells a proposal draws from: cells (G, G) of `step` px from `origin`, and
+    each cell's log-probability (-inf where its ray misses the sphere)."""
+
+    origin: Float[Array, " 2"]
+    step: Float[Array, ""]
+    log_prob: Float[Array, "grid grid"]
+
+
+def pixel_ray(camera: Camera, uv: Float[Array, " 2"], iterations: int = 8):
+    """The camera centre and the unit world direction of the ray through pixel `uv` (skew
+    and distortion undone, the distortion by fixed-point iteration as cv2.undistortPoints)."""
+    K, dist = camera.K, camera.dist
+    yd = (uv[1] - K[1, 2]) / K[1, 1]
+    xd = (uv[0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    x, y = xd, yd
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x, y = (xd - dx) / radial, (yd - dy) / radial
+    d_cam = jnp.stack([x, y, jnp.ones_like(x)])
+    d = camera.R.T @ d_cam
+    centre = -camera.R.T @ camera.t
+    return centre, d / jnp.linalg.norm(d)
+
+
+def ray_sphere(origin, direction, centre, radius):
+    """Distances along a unit ray to its two meetings with a sphere (near, far), and whether
+    it meets it at all (if not, both are the distance of the closest approach)."""
+    oc = origin - centre
+    b = jnp.dot(direction, oc)
+    disc = b * b - (jnp.dot(oc, oc) - radius * radius)
+    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    return -b - root, -b + root, disc >= 0.0
+
+
+def window(
+    settings,
+    camera: Camera,
+    frame: UInt32[Array, "height width"],
+    reference: Float[Array, " cells"],
+    centre: Float[Array, " 3"],
+    radius: Float[Array, ""],
+) -> Window:
+    """Score the cells of the window the joint can reach in this view.
+
+    Each cell's score is the mean over a 3x3 pattern of its pixels of sqrt(reference bin)
+    (the back-projection of the reference histogram); log-probabilities are
+    `image_sharpness` x score, normalised over the cells whose centre ray meets the sphere.
+    """
+    grid = settings.image_grid
+    c_uv, _ = project(camera, centre)
+    z = jnp.maximum(jnp.dot(camera.R[2], centre) + camera.t[2], 1.0)
+    reach = 1.1 * radius * camera.K[0, 0] / z
+    step = 2.0 * reach / grid
+    origin = c_uv - reach
+    offsets = (jnp.arange(grid, dtype=jnp.float32) + 0.5) * step
+    cx, cy = origin[0] + offsets[None, :], origin[1] + offsets[:, None]
+    cx, cy = jnp.broadcast_to(cx, (grid, grid)), jnp.broadcast_to(cy, (grid, grid))
+    pattern = (jnp.arange(3, dtype=jnp.float32) - 1.0) * (step / 3.0)
+    px, py = jnp.meshgrid(pattern, pattern)
+    xs = cx[..., None] + px.reshape(-1)  # (G, G, 9): a 3x3 pattern in every cell
+    ys = cy[..., None] + py.reshape(-1)
+    size = jnp.stack([camera.width, camera.height])
+    words, inside = appearance.sample_words(frame, size, xs.reshape(-1), ys.reshape(-1))
+    bins = appearance.word_bins(words, settings.bins)
+    value = jnp.where(inside, jnp.sqrt(reference[bins]), 0.0).reshape(grid, grid, 9).mean(-1)
+
+    def meets(u, v):
+        o, d = pixel_ray(camera, jnp.stack([u, v]))
+        return ray_sphere(o, d, centre, radius)[2]
+
+    ok = jax.vmap(jax.vmap(meets))(cx, cy) & (value > 0)
+    logits = jnp.where(ok, settings.image_sharpness * value, -jnp.inf)
+    norm = jax.nn.logsumexp(jnp.where(ok, logits, -1e30))
+    return Window(origin, step, jnp.where(ok, logits - norm, -jnp.inf))
+
+
+def draw(
+    key: PRNGKeyArray,
+    camera: Camera,
+    win: Window,
+    centre: Float[Array, " 3"],
+    radius: Float[Array, ""],
+    num: int,
+) -> Float[Array, "num 3"]:
+    """`num` points on the sphere: a cell by its probability, a pixel uniformly in it, the
+    near or the far meeting of its ray (evenly)."""
+    grid = win.log_prob.shape[0]
+    k_cell, k_pixel, k_branch = jax.random.split(key, 3)
+    flat = jnp.where(jnp.isfinite(win.log_prob), win.log_prob, -1e30).reshape(-1)
+    cells = jax.random.categorical(k_cell, flat, shape=(num,))
+    row, col = cells // grid, cells % grid
+    jitter = jax.random.uniform(k_pixel, (num, 2), jnp.float32)
+    uv = win.origin + (jnp.stack([col, row], -1).astype(jnp.float32) + jitter) * win.step
+    far = jax.random.bernoulli(k_branch, 0.5, (num,))
+
+    def lift(p, is_far):
+        o, d = pixel_ray(camera, p)
+        near_t, far_t, _ = ray_sphere(o, d, centre, radius)
+        point = o + jnp.where(is_far, far_t, near_t) * d
+        # On a cell's edge the ray may just miss: back onto the sphere.
+        off = point - centre
+        return centre + off * (radius / jnp.maximum(jnp.linalg.norm(off), 1e-6))
+
+    return jax.vmap(lift)(uv, far)
+
+
+def log_density(
+    camera: Camera,
+    win: Window,
+    centre: Float[Array, " 3"],
+    points: Float[Array, "points 3"],
+) -> Float[Array, " points"]:
+    """Log density (per mm^2 of the sphere's surface) of `draw` at points on the sphere.
+
+    Pixel density (cell probability / cell area) times the area the sphere's surface
+    element covers in the image, f^2 |cos theta| / (d^2 cos^3 alpha) (theta between ray and
+    surface normal, alpha between ray and optical axis, d the distance), halved for the
+    branch. Distortion's own area change is left out (a few percent at these fields of
+    view). -inf outside the window.
+    """
+    grid = win.log_prob.shape[0]
+    uv, _ = jax.vmap(project, (None, 0))(camera, points)
+    cell = jnp.floor((uv - win.origin) / win.step).astype(jnp.int32)
+    inside = jnp.all((cell >= 0) & (cell < grid), axis=-1)
+    cell = jnp.clip(cell, 0, grid - 1)
+    log_cell = win.log_prob[cell[:, 1], cell[:, 0]]
+    eye = -camera.R.T @ camera.t
+    ray = points - eye
+    dist = jnp.linalg.norm(ray, axis=-1)
+    ray = ray / dist[:, None]
+    normal = points - centre
+    normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+    cos_theta = jnp.maximum(jnp.abs(jnp.sum(ray * normal, -1)), 1e-3)
+    cos_alpha = jnp.maximum(ray @ camera.R[2], 1e-3)
+    log_area = (
+        2.0 * jnp.log(camera.K[0, 0])
+        + jnp.log(cos_theta)
+        - 2.0 * jnp.log(dist)
+        - 3.0 * jnp.log(cos_alpha)
+    )
+    out = log_cell - 2.0 * jnp.log(win.step) + log_area - jnp.log(2.0)
+    return jnp.where(inside & jnp.isfinite(log_cell), out, -jnp.inf)
+
+
+def log_dynamics_density(
+    points: Float[Array, "points 3"],
+    means: Float[Array, "particles 3"],
+    centre: Float[Array, " 3"],
+    radius: Float[Array, ""],
+    variance: Float[Array, ""],
+) -> Float[Array, " points"]:
+    """Log density (per mm^2 of the sphere) of the dynamics proposal at points on the sphere:
+    the mixture over particles of isotropic Gaussians of `variance` around each predicted
+    mean moved onto the sphere, in the tangent plane (good while the noise is small beside
+    the bone)."""
+    off = means - centre
+    on = centre + off * (radius / jnp.maximum(jnp.linalg.norm(off, axis=-1, keepdims=True), 1e-6))
+    d2 = jnp.sum((points[:, None, :] - on[None, :, :]) ** 2, axis=-1)
+    log_k = -0.5 * d2 / variance - jnp.log(2.0 * jnp.pi * variance)
+    return jax.nn.logsumexp(log_k, axis=1) - jnp.log(float(means.shape[0]))

@@ -1,0 +1,105 @@
+"""The likelihood's own view of given poses: every term's score, frame by frame.
+
+Scoring the true pose beside the tracker's estimate tells the two failures apart: where the
+truth scores lower than the estimate the likelihood is wrong (the search found what it asked
+for); where it scores higher the search is (the particles were not there).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjm_jax.arm import likelihood
+from hjm_jax.arm.model import make_scene
+from hjm_jax.arm.projection import stack
+from hjm_jax.data.sequence import Sequence
+from hjm_jax.errors import InputError
+from hjm_jax.settings import Settings
+from hjm_jax.tracking.options import resolve
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "chain"))
+def _frame_scores(frame, poses, background, scene, *, settings, chain):
+    table = likelihood.term_table(settings, chain)
+    which = tuple(range(len(table.terms)))
+
+    def one(pose):
+        return likelihood.term_scores(
+            settings,
+            table,
+            which,
+            frame,
+            scene.cameras,
+            scene.references,
+            scene.view_weights,
+            pose,
+            None,
+            scene.geometry,
+            background,
+            scene.templates,
+        )
+
+    return jax.vmap(one)(poses)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _refresh(background, frame, pose, scene, *, settings):
+    return likelihood.refresh_background(
+        settings, background, frame, scene.cameras, pose, scene.geometry
+    )
+
+
+def term_scores(
+    seq: Sequence,
+    poses: dict[str, np.ndarray],
+    settings: Settings | None = None,
+    root: str = "tracked",
+    background_from: str = "estimate",
+) -> tuple[tuple[str, ...], dict[str, np.ndarray]]:
+    """Each term's score (its similarity summed over views, or a penalty) at every frame of
+    each named pose sequence (T, 3, 3) mm, with references from frame 0 and `seq.init`, as
+    the filter computes them. The background model is refreshed as the filter refreshes it,
+    from the poses named `background_from` (the tracker's estimate).
+    Returns (term names, {name: (T, terms)})."""
+    options = resolve(200, "hjm", root, 0, settings, views=seq.num_views)
+    settings, chain = options.settings.static(), options.chain
+    names = list(poses)
+    arr = np.stack([np.asarray(poses[n], np.float32) for n in names])
+    if arr.ndim != 4 or arr.shape[1:] != (seq.num_frames, 3, 3):
+        raise InputError(f"poses: each must be ({seq.num_frames}, 3, 3), got {list(arr.shape)}")
+    cams = stack(seq.cameras)
+    chunks = seq.packed_chunks(1)
+    _, first = next(chunks)
+    scene = jax.jit(make_scene, static_argnames=("settings", "chain"))(
+        settings,
+        chain,
+        jnp.asarray(first[0]),
+        cams,
+        jnp.asarray(seq.init, jnp.float32),
+        jnp.asarray(seq.view_weights, jnp.float32),
+        {k: jnp.float32(v) for k, v in options.settings.traced().items()},
+    )
+    refresh_from = arr[names.index(background_from)] if background_from in names else None
+    background, age, out = scene.background, 0, []
+    for t, (_, frame) in enumerate([(1, first), *chunks]):
+        frame = jnp.asarray(frame[0])
+        out.append(
+            np.asarray(
+                _frame_scores(frame, arr[:, t], background, scene, settings=settings, chain=chain)
+            )
+        )
+        age += 1
+        if (
+            refresh_from is not None
+            and age >= settings.background_every
+            and background.size > len(cams.R)
+        ):
+            background = _refresh(background, frame, refresh_from[t], scene, settings=settings)
+            age = 0
+    scores = np.stack(out, axis=1)
+    table = likelihood.term_table(settings, chain)
+    return tuple(t.name for t in table.terms), {n: scores[i] for i, n in enumerate(names)}

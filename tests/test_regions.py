@@ -1,0 +1,233 @@
+"""The likelihood's additions against independent references: region geometry by brute force,
+the joint-limit prior against NumPy, the spatial template against a loop, the width
+measurement on an image of known width, the dominant-mode estimate against a NumPy mean
+shift, the adaptive tempering exponent against a grid search, and the image-driven
+proposal's rays and densities (rays against cv2.projectPoints, densities integrated by
+Monte Carlo over the sphere)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hjm_jax as hjm
+from hjm_jax.arm import appearance, likelihood, seeding
+from hjm_jax.arm.projection import stack
+from hjm_jax.data.calibration import camera_from_dict, project_points
+from hjm_jax.data.opencv import cv2
+from hjm_jax.filters.base import effective_sample_size, tempering_exponent, weighted_mode
+
+S = hjm.Settings()
+UV = jnp.array([[100.0, 120.0], [160.0, 200.0]])  # parent, child projections
+WIDTH = 14.0
+
+
+def _frame(a, along, across):
+    """Sample points in the limb's frame: along from the parent (px), across (px)."""
+    d = np.asarray(UV[1] - UV[0])
+    length = np.linalg.norm(d)
+    u = d / length
+    n = np.array([-u[1], u[0]])
+    rel = np.stack([np.asarray(a[0]), np.asarray(a[1])], -1) - np.asarray(UV[0])
+    return rel @ u, rel @ n, length
+
+
+def test_disc_samples_are_the_grid_points_within_the_radius():
+    xs, ys, w = likelihood.disc_region(S, UV[1:], WIDTH)
+    r = S.disc_scale * WIDTH
+    side = 2 * r
+    g = (np.arange(S.patch_samples) + 0.5) / S.patch_samples - 0.5
+    gx, gy = np.meshgrid(g * side, g * side)
+    inside = gx**2 + gy**2 <= r * r  # brute force over the grid
+    assert int(np.sum(np.asarray(w) > 0)) == int(inside.sum())
+    d = np.hypot(np.asarray(xs) - float(UV[1, 0]), np.asarray(ys) - float(UV[1, 1]))
+    assert np.all(d[np.asarray(w) > 0] <= r + 1e-4)
+
+
+def test_beyond_lies_past_the_child_and_bands_beside_the_limb():
+    xs, ys, w = likelihood.beyond_region(S, UV, WIDTH)
+    along, across, length = _frame((xs, ys), None, None)
+    lo, hi = length + 0.5 * WIDTH, length + (0.5 + S.beyond) * WIDTH
+    assert np.all((along > lo - 1e-3) & (along < hi + 1e-3))
+    assert np.all(np.abs(across) <= 0.5 * S.limb_fill * WIDTH + 1e-3)
+    xs, ys, w = likelihood.bands_region(S, UV, WIDTH)
+    along, across, length = _frame((xs, ys), None, None)
+    inner = (0.5 + S.band_gap) * WIDTH
+    outer = (0.5 + S.band_gap + S.band_width) * WIDTH
+    assert np.all((np.abs(across) >= inner - 1e-3) & (np.abs(across) <= outer + 1e-3))
+    assert np.all((along >= 0.1 * length - 1e-3) & (along <= 0.9 * length + 1e-3))
+    assert np.sum(across > 0) == np.sum(across < 0)  # both sides, equally
+
+
+def test_flexion_prior_matches_numpy():
+    rng = np.random.default_rng(0)
+    poses = rng.normal(0, 200, (64, 3, 3))
+    got = np.asarray(jax.vmap(lambda p: likelihood.flexion_prior(S, p))(jnp.asarray(poses)))
+    for p, g in zip(poses, got, strict=True):
+        u, f = p[1] - p[0], p[2] - p[1]
+        angle = np.degrees(np.arccos(np.clip(u @ f / np.linalg.norm(u) / np.linalg.norm(f), -1, 1)))
+        want = np.radians(max(angle - S.max_flexion, 0.0))
+        assert g == pytest.approx(want, abs=2e-3)
+    assert np.any(got > 0) and np.any(got == 0)
+
+
+def test_template_similarity_matches_a_loop():
+    rng = np.random.default_rng(1)
+    c = rng.uniform(0, 255, (5, 64, 3))
+    ref = np.concatenate([rng.uniform(0, 255, (5, 64, 3)), rng.integers(0, 2, (5, 64, 1))], -1)
+    inside = rng.integers(0, 2, (5, 64)).astype(np.float32)
+    w = rng.uniform(0.1, 1, 64)
+    got = np.asarray(likelihood.template_similarity(S, c, inside, ref, w))
+    for r in range(5):
+        num = den = 0.0
+        for s in range(64):
+            k = w[s] * inside[r, s] * ref[r, s, 3]
+            num += k * np.exp(-0.5 * np.sum((c[r, s] - ref[r, s, :3]) ** 2) / S.template_sigma**2)
+            den += k
+        assert got[r] == pytest.approx(num / den if den else 0.0, rel=1e-4, abs=1e-6)
+    same = likelihood.template_similarity(S, ref[..., :3], np.ones((5, 64)), ref, w)
+    assert np.allclose(np.where(ref[..., 3].sum(-1) > 0, 1.0, 0.0), same, atol=1e-5)
+
+
+def _bar_camera():
+    return camera_from_dict(
+        {
+            "width": 320,
+            "height": 240,
+            "K": [[500.0, 0, 160.0], [0, 500.0, 120.0], [0, 0, 1]],
+            "R": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]],
+            "t": [0.0, 0.0, 0.0],
+        }
+    )
+
+
+@pytest.mark.parametrize("bar_px", [10, 16, 24])
+def test_measured_width_is_the_drawn_width(bar_px):
+    """A horizontal bar of known width (px) on a background of another colour: the width read
+    off frame 0 is the bar's, within the strips' 2 px spacing."""
+    cam = _bar_camera()
+    img = np.full((240, 320, 3), (40, 90, 160), np.uint8)
+    img[120 - bar_px // 2 : 120 + bar_px // 2, :] = (200, 180, 60)
+    z = 3000.0
+    pose = np.array([[-300.0, 0.0, z], [0.0, 0.0, z], [250.0, 0.0, z]])
+    # Bones chosen so the anthropometric prior (a third of the bone, at this depth) does not
+    # clip the measurement: prior = bone / 3 * f / z px.
+    bones = jnp.full(2, 3.0 * bar_px * z / 500.0)
+    frames = appearance.pack_rgb(jnp.asarray(img))[None]
+    widths = likelihood.measure_widths(S, frames, stack([cam]), jnp.asarray(pose), bones)
+    assert np.all(np.abs(np.asarray(widths) - bar_px) <= 2.0)
+
+
+def test_weighted_mode_is_a_numpy_mean_shift_and_stays_on_one_branch():
+    rng = np.random.default_rng(2)
+    near = rng.normal([0, 0, 0], 8, (120, 3))
+    far = rng.normal([0, 0, 200], 8, (80, 3))
+    x = np.concatenate([near, far]).astype(np.float32)
+    logw = np.log(np.full(200, 1 / 200, np.float32))
+    logw[5] += 1.0  # the heaviest particle, on the near branch
+    logw -= np.log(np.exp(logw).sum())
+    got = np.asarray(weighted_mode(jnp.asarray(logw), jnp.asarray(x), 30.0, 4))
+    m = x[np.argmax(logw)].astype(np.float64)
+    for _ in range(4):  # the reference: a plain loop of weighted mean shift
+        k = np.exp(logw) * np.exp(-0.5 * np.sum((x - m) ** 2, -1) / 30.0**2)
+        m = (k[:, None] * x).sum(0) / k.sum()
+    assert np.allclose(got, m, atol=1e-3)
+    assert np.linalg.norm(got - near.mean(0)) < 5.0
+    mean = (np.exp(logw)[:, None] * x).sum(0)
+    assert mean[2] > 60.0  # the weighted mean lies between the branches
+
+
+@pytest.mark.parametrize("target", [0.3, 0.5, 0.8])
+def test_tempering_exponent_is_the_largest_keeping_the_ess(target):
+    rng = np.random.default_rng(3)
+    ll = jnp.asarray(rng.normal(0, 30, 400), jnp.float32)
+    beta = float(tempering_exponent(ll, target))
+
+    def ess(b):
+        lw = b * (ll - ll.max())
+        return float(effective_sample_size(lw - jax.scipy.special.logsumexp(lw))) / 400
+
+    grid = np.linspace(0, 1, 4001)[1:]
+    best = max(b for b in grid if ess(b) >= target)  # brute force
+    assert ess(beta) >= target - 1e-4
+    assert beta == pytest.approx(best, abs=2e-3)
+    assert float(tempering_exponent(ll * 1e-6, target)) == 1.0  # a flat likelihood: no softening
+
+
+def _camera():
+    return camera_from_dict(
+        {
+            "width": 640,
+            "height": 480,
+            "K": [[800.0, 0.7, 330.0], [0, 795.0, 236.0], [0, 0, 1]],
+            "dist": [-0.12, 0.03, 4e-4, -3e-4, 0.0],
+            "rvec": [0.1, -0.2, 0.05],
+            "t": [50.0, -30.0, 4000.0],
+        }
+    )
+
+
+def test_pixel_rays_pass_through_the_points_that_project_there():
+    cam = _camera()
+    rng = np.random.default_rng(4)
+    pts = rng.uniform([-600, -400, -300], [600, 400, 300], (50, 3))
+    uv, _ = project_points(cam, pts)
+    dev = stack([cam])
+    one = jax.tree.map(lambda a: a[0], dev)
+    for p, q in zip(pts, uv, strict=True):
+        o, d = seeding.pixel_ray(one, jnp.asarray(q, jnp.float32))
+        o, d = np.asarray(o, np.float64), np.asarray(d, np.float64)
+        off = p - o
+        assert np.linalg.norm(off - (off @ d) * d) < 0.5  # mm from the ray
+    # cv2's own undistortion agrees on the normalised coordinates of one pixel.
+    K = np.asarray(cam.K)
+    K0 = K.copy()
+    K0[0, 1] = 0.0
+    q = np.array([[[400.0, 300.0]]])
+    und = cv2.undistortPoints(q, K0, np.asarray(cam.dist)).reshape(2)
+    o, d = seeding.pixel_ray(
+        one._replace(K=one.K.at[0, 1].set(0.0)), jnp.asarray(q.reshape(2), jnp.float32)
+    )
+    d_cam = np.asarray(cam.R) @ np.asarray(d)
+    assert np.allclose(d_cam[:2] / d_cam[2], und, atol=1e-4)
+
+
+def test_ray_sphere_meets_where_numpy_says():
+    o, d = jnp.zeros(3), jnp.array([0.0, 0.0, 1.0])
+    near, far, hit = seeding.ray_sphere(o, d, jnp.array([30.0, 0.0, 1000.0]), 50.0)
+    assert bool(hit)
+    assert float(near) == pytest.approx(1000 - 40, abs=1e-3)
+    assert float(far) == pytest.approx(1000 + 40, abs=1e-3)
+    assert not bool(seeding.ray_sphere(o, d, jnp.array([80.0, 0.0, 1000.0]), 50.0)[2])
+
+
+def _uniform_on_sphere(rng, centre, radius, n):
+    v = rng.normal(size=(n, 3))
+    return centre + radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_proposal_densities_integrate_to_one_over_the_sphere():
+    """Both densities are per mm^2 of the sphere: their Monte Carlo integrals over it (4 pi r^2
+    times the mean at uniform points) are 1 within 10% (the image draw loses a little where a
+    cell's pixels miss the sphere near its silhouette; distortion's area change is left out).
+    With 400 000 points the Monte Carlo error is under 2%."""
+    cam = _camera()
+    one = jax.tree.map(lambda a: a[0], stack([cam]))
+    rng = np.random.default_rng(5)
+    centre = jnp.array([100.0, -50.0, 200.0])
+    radius = jnp.float32(250.0)
+    img = rng.integers(0, 255, (480, 640, 3)).astype(np.uint8)
+    frame = appearance.pack_rgb(jnp.asarray(img))
+    reference = jnp.asarray(rng.dirichlet(np.ones(512)), jnp.float32)
+    win = seeding.window(S, one, frame, reference, centre, radius)
+    u = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 400_000), jnp.float32)
+    area = 4 * np.pi * 250.0**2
+    g = np.exp(np.asarray(seeding.log_density(one, win, centre, u), np.float64))
+    assert area * g.mean() == pytest.approx(1.0, abs=0.1)
+    means = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 16), jnp.float32)
+    p = np.exp(np.asarray(seeding.log_dynamics_density(u, means, centre, radius, 40.0)))
+    assert area * p.mean() == pytest.approx(1.0, abs=0.05)
+    # Drawn points lie on the sphere and inside the window's cells of positive probability.
+    x = seeding.draw(jax.random.PRNGKey(0), one, win, centre, radius, 500)
+    assert np.allclose(np.linalg.norm(np.asarray(x - centre), axis=1), 250.0, atol=0.05)
+    assert np.all(np.isfinite(np.asarray(seeding.log_density(one, win, centre, x))))
