@@ -92,9 +92,16 @@ def decode(seq: hjm.Sequence) -> tuple[np.ndarray, float]:
     return np.concatenate(chunks), ms
 
 
-def time_filter(seq, packed, method, n, repeats, frames, root="fixed"):
+# The seed's tables are reproduced with the seed's filter (its likelihood and estimate);
+# `--defaults` runs them with this project's defaults instead.
+SETTINGS = {"paper": hjm.Settings.paper(), "default": hjm.Settings()}
+USE = {"settings": SETTINGS["paper"]}
+
+
+def time_filter(seq, packed, method, n, repeats, frames, root="fixed", settings=None):
     """(compile s, [ms/frame per repeat]) of one chunk of `frames` frames on the device."""
-    options = resolve(n, method, root, views=seq.num_views)
+    settings = settings if settings is not None else USE["settings"]
+    options = resolve(n, method, root, settings=settings, views=seq.num_views)
     static = programs.Static(options.settings.static(), method, options.chain, n)
     cams = projection.stack(seq.cameras)
     scene, state0 = programs.start_jit(
@@ -125,7 +132,10 @@ def time_filter(seq, packed, method, n, repeats, frames, root="fixed"):
 def accuracy(seq, method, n, seeds, root="fixed"):
     """Per joint and axis Mean/Std (eqs. 14-15) averaged over seeds, and the 3D means."""
     runs = [
-        hjm.evaluate(hjm.track(seq, particles=n, method=method, root=root, seed=s), seq.truth)
+        hjm.evaluate(
+            hjm.track(seq, particles=n, method=method, root=root, seed=s, settings=USE["settings"]),
+            seq.truth,
+        )
         for s in seeds
     ]
     out = {}
@@ -168,7 +178,13 @@ def main(argv=None) -> dict:
     p.add_argument("--smoke", action="store_true", help="tiny sizes: checks the script runs")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write the scaling plot (PNG) here")
+    p.add_argument(
+        "--defaults",
+        action="store_true",
+        help="this project's default likelihood and search instead of the seed's",
+    )
     args = p.parse_args(argv)
+    USE["settings"] = SETTINGS["default" if args.defaults else "paper"]
     if args.smoke:
         sizes, frames, timed, repeats, seeds, motion = [4], 12, 4, 1, [0], "gesture"
         scaling_hjm, scaling_naive, long_lengths = [4], [4], []

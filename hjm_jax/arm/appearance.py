@@ -246,9 +246,7 @@ def region_histograms(
     num_cells = bins**3
     offsets = (jnp.arange(num_regions, dtype=jnp.int32) * num_cells)[:, None]
     if kind == "hard" and interpolation == "nearest":
-        col = jnp.round(jnp.clip(xs, 0.0, w - 1.0)).astype(jnp.int32)
-        row = jnp.round(jnp.clip(ys, 0.0, h - 1.0)).astype(jnp.int32)
-        words = flat.at[base + row * width + col].get(mode="promise_in_bounds")
+        words = region_words(frames, sizes, views, xs, ys)
         cells = word_bins(words.reshape(-1), bins).reshape(words.shape) + offsets
         return _scatter_histograms(cells, weights, num_regions, num_cells)
     colours = _sample_packed(flat, base, width, w, h, xs, ys, interpolation)

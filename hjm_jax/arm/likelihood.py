@@ -437,44 +437,54 @@ def measure_widths(
     length, at the limb's depth), which it falls back to where the limb is too short in the
     image to measure.
     """
-    offsets = jnp.arange(1, 41, dtype=jnp.float32)  # px from the axis
+    offsets = np.arange(0, 41, dtype=np.float32)  # px from the axis (0: the axis itself)
+    offsets[0] = 0.5
     uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
     z = depths(cameras, pose)
     sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
     n_along = settings.samples_along * REFERENCE_DENSITY
+    num_views = uv.shape[0]
 
-    def strips(image, size, a, b, off):
-        """Histogram of the two strips `off` px either side of the axis from a to b."""
+    def strips(a, b):
+        """(offsets, 2 n_along) points of the strip pairs either side of the axis a -> b."""
         _, normal = _direction(jnp.stack([a, b]))
-        pts = [
-            appearance.rectangle_points(
-                a + s * off * normal, b + s * off * normal, height=0.0, n_along=n_along, n_across=1
-            )
-            for s in (-1.0, 1.0)
-        ]
-        xs, ys, w = (jnp.concatenate([p[i] for p in pts]) for i in range(3))
-        return appearance.region_histogram(
-            image, size, xs, ys, w, bins=settings.bins, interpolation="nearest"
+        t = (jnp.arange(n_along, dtype=jnp.float32) + 0.5) / n_along
+        line = a[None, :] + t[:, None] * (b - a)[None, :]  # (n_along, 2)
+        side = jnp.concatenate([-jnp.ones(n_along), jnp.ones(n_along)])
+        pts = jnp.concatenate([line, line])[None] + (
+            offsets[:, None, None] * side[None, :, None] * normal[None, None, :]
         )
+        return pts[..., 0], pts[..., 1]
 
-    def edge(image, size, a, b):
-        """Twice the first offset whose strips stop looking like the axis (0: none does)."""
-        axis = strips(image, size, a, b, jnp.float32(0.5))
-        sims = jax.vmap(lambda o: appearance.bhattacharyya(strips(image, size, a, b, o), axis))(
-            offsets
-        )
-        below = sims < settings.width_edge
-        return jnp.where(jnp.any(below), 2.0 * offsets[jnp.argmax(below)], 0.0)
-
+    # Every strip of both limbs in every view as one batch of regions: one gather, one
+    # scatter (region (limb, view, offset)).
+    xs, ys = jax.vmap(jax.vmap(strips))(uv[:, :2], uv[:, 1:])  # (V, 2, offsets, S)
+    xs = jnp.swapaxes(xs, 0, 1).reshape(-1, 2 * n_along)
+    ys = jnp.swapaxes(ys, 0, 1).reshape(-1, 2 * n_along)
+    views = np.tile(np.repeat(np.arange(num_views, dtype=np.int32), len(offsets)), 2)
+    hist = appearance.region_histograms(
+        frames,
+        sizes,
+        jnp.asarray(views),
+        xs,
+        ys,
+        jnp.ones_like(xs),
+        bins=settings.bins,
+        interpolation="nearest",
+    ).reshape(2, num_views, len(offsets), -1)
+    sims = appearance.bhattacharyya(hist[:, :, 1:], hist[:, :, :1])  # (2, V, offsets - 1)
+    below = sims < settings.width_edge
+    measured = jnp.where(
+        jnp.any(below, -1), 2.0 * jnp.asarray(offsets[1:])[jnp.argmax(below, -1)], 0.0
+    )
     out = []
     for limb in (0, 1):
         a, b = uv[:, limb], uv[:, limb + 1]
         at = jnp.maximum(0.5 * (z[:, limb] + z[:, limb + 1]), 1.0)
         prior = bones_mm[limb] / 3.0 * cameras.K[:, 0, 0] / at
-        measured = jax.vmap(edge)(frames, sizes, a, b)
         length = jnp.linalg.norm(b - a, axis=-1)
-        ok = (measured > 0) & (length > 2.0 * prior)
-        out.append(jnp.where(ok, jnp.clip(measured, 0.6 * prior, 1.6 * prior), prior))
+        ok = (measured[limb] > 0) & (length > 2.0 * prior)
+        out.append(jnp.where(ok, jnp.clip(measured[limb], 0.6 * prior, 1.6 * prior), prior))
     return jnp.stack(out, axis=1)
 
 

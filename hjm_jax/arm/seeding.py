@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Float, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import appearance
@@ -43,13 +44,16 @@ def pixel_ray(camera: Camera, uv: Float[Array, " 2"], iterations: int = 8):
     yd = (uv[1] - K[1, 2]) / K[1, 1]
     xd = (uv[0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
-    x, y = xd, yd
-    for _ in range(iterations):
+
+    def step(_, xy):
+        x, y = xy
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        x, y = (xd - dx) / radial, (yd - dy) / radial
+        return (xd - dx) / radial, (yd - dy) / radial
+
+    x, y = lax.fori_loop(0, iterations, step, (xd, yd))
     d_cam = jnp.stack([x, y, jnp.ones_like(x)])
     d = camera.R.T @ d_cam
     centre = -camera.R.T @ camera.t

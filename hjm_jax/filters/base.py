@@ -244,12 +244,13 @@ def weighted_mode(
     kernel of std `bandwidth`, from the heaviest particle. Where the cloud has two branches
     (a limb and its mirror image in depth) this stays on the heavier one; eq. (10)'s mean
     would land between them."""
-    x = particles[jnp.argmax(log_weights)]
-    for _ in range(steps):
+
+    def shift(_, x):
         d2 = jnp.sum((particles - x) ** 2, axis=-1)
         logk = log_weights - 0.5 * d2 / (bandwidth * bandwidth)
-        x = weighted_mean(logk - jax.nn.logsumexp(logk), particles)
-    return x
+        return weighted_mean(logk - jax.nn.logsumexp(logk), particles)
+
+    return lax.fori_loop(0, steps, shift, particles[jnp.argmax(log_weights)])
 
 
 def scan_frames(
