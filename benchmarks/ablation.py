@@ -71,6 +71,8 @@ def configurations() -> dict[str, hjm.Settings]:
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
     for name in (
+        "forearm_edges",
+        "upper_arm_edges",
         "forearm_bands",
         "upper_arm_bands",
         "forearm_background",

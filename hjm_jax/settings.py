@@ -33,6 +33,7 @@ REGION_JOINTS = {
     "beyond": 2,
     "bands": 2,
     "template": 1,
+    "edges": 2,
     "flexion": 3,
 }
 PRIOR_REGIONS = ("flexion",)
@@ -137,6 +138,8 @@ TERMS = {
             kind="penalty",
             reference="upper_arm",
         ),
+        Term("forearm_edges", "edges", (ELBOW, WRIST), factors=(WRIST,), weight=0.5),
+        Term("upper_arm_edges", "edges", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW), weight=0.5),
         Term(
             "forearm_background",
             "limb",
@@ -231,6 +234,7 @@ class Settings(NamedTuple):
     template_scale: float = 4.0
     template_samples: int = 8
     template_sigma: float = 30.0
+    edge_offset: float = 0.25  # region "edges": contrast measured this many widths either side
     # The background model (for terms against `BACKGROUND`): frame 0, refreshed every
     # `background_every` frames wherever the estimated arm is more than `background_margin`
     # limb widths away (static cameras: what is not the arm is mostly what was there).
@@ -311,6 +315,7 @@ class Settings(NamedTuple):
             "mode_bandwidth",
             "template_scale",
             "template_sigma",
+            "edge_offset",
         ):
             if not getattr(self, name) > 0:
                 raise InputError(f"settings.{name}: must be positive")

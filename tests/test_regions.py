@@ -231,3 +231,36 @@ def test_proposal_densities_integrate_to_one_over_the_sphere():
     x = seeding.draw(jax.random.PRNGKey(0), one, win, centre, radius, 500)
     assert np.allclose(np.linalg.norm(np.asarray(x - centre), axis=1), 250.0, atol=0.05)
     assert np.all(np.isfinite(np.asarray(seeding.log_density(one, win, centre, x))))
+
+
+def test_edge_score_is_the_contrast_across_the_sides_and_peaks_on_the_outline():
+    """A vertical bar 16 px wide: the edge score of a limb along the bar's axis with the
+    bar's width is the contrast of the two colours (a loop over the sample pairs gives the
+    same), and a limb shifted off the outline scores less."""
+    cam = _bar_camera()
+    img = np.full((240, 320, 3), (40, 90, 160), np.uint8)
+    img[:, 152:168] = (200, 180, 60)
+    frames = appearance.pack_rgb(jnp.asarray(img))[None]
+    cams = stack([cam])
+    term = hjm.Term("e", "edges", (0, 1), factors=(1,))
+    z = 3000.0
+
+    def score(x_px):
+        x = (x_px - 160.0) * z / 500.0
+        pose = jnp.asarray([[x, -600.0, z], [x, 600.0, z], [x, 900.0, z]], jnp.float32)
+        geometry = likelihood.Geometry(jnp.full((1, 2), 16.0), likelihood.depths(cams, pose))
+        return float(likelihood.edge_scores(S, frames, cams, (term,), pose, geometry)[0, 0])
+
+    contrast = np.linalg.norm(np.array([200, 180, 60]) - np.array([40, 90, 160])) / (255 * 3**0.5)
+    inner, outer = likelihood.edge_points(S, jnp.array([[160.0, 20.0], [160.0, 220.0]]), 16.0)
+    pairs = [
+        np.linalg.norm(
+            img[int(round(i[1])), int(round(i[0]))].astype(float)
+            - img[int(round(o[1])), int(round(o[0]))].astype(float)
+        )
+        / (255 * 3**0.5)
+        for i, o in zip(np.asarray(inner), np.asarray(outer), strict=True)
+    ]
+    assert np.mean(pairs) == pytest.approx(contrast, abs=1e-6)
+    assert score(160.0) == pytest.approx(contrast, abs=0.02)
+    assert score(166.0) < 0.7 * score(160.0)

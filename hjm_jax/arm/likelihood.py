@@ -134,6 +134,24 @@ def template_region(settings: Settings, uv, width, density: int = 1) -> Points:
     )
 
 
+def edge_points(settings: Settings, uv, width):
+    """Sample pairs straddling the limb's two long sides: (inner, outer) points (2, S) each,
+    `edge_offset` widths either side of each side line, along the limb's middle."""
+    along, normal = _direction(uv)
+    d = uv[1] - uv[0]
+    n = settings.samples_along
+    t = 0.1 + 0.8 * (jnp.arange(n, dtype=jnp.float32) + 0.5) / n
+    line = uv[0][None, :] + t[:, None] * d[None, :]
+    e = settings.edge_offset * width
+    inner, outer = [], []
+    for side in (-1.0, 1.0):
+        edge = line + side * 0.5 * width * normal
+        inner.append(edge - side * e * normal)
+        outer.append(edge + side * e * normal)
+    inner, outer = jnp.concatenate(inner), jnp.concatenate(outer)
+    return inner, outer
+
+
 # Region samplers by name: (settings, (n, 2) projections of the term's joints, the limb's
 # apparent width px, density) -> sample points (xs, ys, kernel weights).
 REGIONS = {
@@ -143,9 +161,38 @@ REGIONS = {
     "beyond": beyond_region,
     "bands": bands_region,
     "template": template_region,
+    "edges": None,  # scored by `edge_scores`, not sampled into a region
 }
 TEMPLATES = ("template",)  # compared sample by sample, not by histogram
-HISTOGRAM_REGIONS = tuple(r for r in REGIONS if r not in TEMPLATES)
+EDGES = ("edges",)  # colour contrast across the limb's sides: no reference
+HISTOGRAM_REGIONS = tuple(r for r in REGIONS if r not in TEMPLATES + EDGES)
+
+
+def edge_scores(settings, frames, cameras, terms, pose, geometry):
+    """(T, V) mean colour contrast across each limb's long sides, in [0, 1]: the distance
+    between the colours just inside and just outside each side, over the largest possible
+    (255 sqrt 3). A limb whose outline is in the image has edges there."""
+    uv, visible = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    widths = region_widths(settings, terms, cameras, pose, geometry)
+    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    num_views = uv.shape[0]
+    out = []
+    for i, t in enumerate(terms):
+        inner, outer = jax.vmap(
+            lambda p, w, t=t: edge_points(settings, p[np.asarray(t.joints)], w)
+        )(uv, widths[:, i])
+        pts = jnp.concatenate([inner, outer], axis=1)  # (V, 2S, 2)
+        views = jnp.arange(num_views, dtype=jnp.int32)
+        colours, inside = appearance.region_colours(
+            frames, sizes, views, pts[..., 0], pts[..., 1], "nearest"
+        )
+        half = inner.shape[1]
+        diff = jnp.linalg.norm(colours[:, :half] - colours[:, half:], axis=-1) / (255.0 * 3**0.5)
+        ok = (inside[:, :half] & inside[:, half:]).astype(jnp.float32)
+        score = jnp.sum(diff * ok, -1) / jnp.maximum(jnp.sum(ok, -1), 1.0)
+        seen = jnp.all(visible[:, np.asarray(t.joints)], axis=1)
+        out.append(jnp.where(seen, score, 0.0))
+    return jnp.stack(out)
 
 
 def flexion_prior(settings: Settings, pose: Float[Array, "3 3"]) -> Float[Array, ""]:
@@ -360,11 +407,7 @@ def reference_histograms(
     unused.)"""
     num_views = cameras.R.shape[0]
     rows = [jnp.zeros((num_views, settings.num_bins), jnp.float32)] * len(table.references)
-    image = [
-        k
-        for k, t in enumerate(table.references)
-        if t.region in REGIONS and t.region not in TEMPLATES
-    ]
+    image = [k for k, t in enumerate(table.references) if t.region in HISTOGRAM_REGIONS]
     if image:
         refs = tuple(table.references[k] for k in image)
         hist, _ = _histograms(settings, frames, cameras, refs, pose, REFERENCE_DENSITY, geometry)
@@ -510,7 +553,12 @@ def term_scores(
     image = [i for i in histogram if table.reference_of[i] >= 0]
     against = [i for i in histogram if table.reference_of[i] < 0]
     templates = [i for i in which if table.terms[i].region in TEMPLATES]
+    edges = [i for i in which if table.terms[i].region in EDGES]
     out = {}
+    if edges:
+        terms = tuple(table.terms[i] for i in edges)
+        sim = edge_scores(settings, frames, cameras, terms, pose, geometry)
+        out.update(zip(edges, jnp.sum(sim * view_weights, axis=-1), strict=True))
     if templates:
         terms = tuple(table.terms[i] for i in templates)
         colours, inside = _template_colours(settings, frames, cameras, terms, pose, geometry)
