@@ -80,6 +80,8 @@ def configurations() -> dict[str, hjm.Settings]:
         "forearm_sides",
     ):
         out[f"default +{name}"] = _with(default, name)
+    out["-drift"] = default._replace(drift=0.0)
+    out["default, drift 0.1"] = default._replace(drift=0.1)
     out["default +2 layers"] = default._replace(layers=2)
     out["default +3 layers"] = default._replace(layers=3)
     return out

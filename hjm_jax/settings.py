@@ -234,6 +234,10 @@ class Settings(NamedTuple):
     template_scale: float = 4.0
     template_samples: int = 8
     template_sigma: float = 30.0
+    # Appearance drift: references blended towards the estimate's regions at this rate per
+    # frame where they still match (similarity >= drift_gate) and nothing is lost; 0: off.
+    drift: float = 0.02
+    drift_gate: float = 0.7
     edge_offset: float = 0.25  # region "edges": contrast measured this many widths either side
     # The background model (for terms against `BACKGROUND`): frame 0, refreshed every
     # `background_every` frames wherever the estimated arm is more than `background_margin`
@@ -297,6 +301,7 @@ class Settings(NamedTuple):
             limb_fill=1.0,
             estimator="mean",
             image_fraction=0.0,
+            drift=0.0,
         )
         return Settings(**{**seed, **changes})
 
@@ -325,6 +330,8 @@ class Settings(NamedTuple):
             raise InputError("settings.image_fraction: must be in [0, 1)")
         if self.image_grid < 2 or not self.image_sharpness >= 0:
             raise InputError("settings.image_grid must be at least 2, image_sharpness >= 0")
+        if not 0 <= self.drift < 1 or not 0 <= self.drift_gate <= 1:
+            raise InputError("settings.drift must be in [0, 1), drift_gate in [0, 1]")
         if self.layers < 1:
             raise InputError("settings.layers: must be at least 1")
         if not 0 < self.layer_shrink <= 1 or not 0 < self.layer_ess < 1:

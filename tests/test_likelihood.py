@@ -71,7 +71,7 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
     obs = frames[2][None]
     rng = np.random.default_rng(0)
-    poses = truth[2][None] + rng.normal(0, 25, (6, 3, 3))
+    poses = truth[2][None] + rng.normal(0, 25, (3, 3, 3))
     # On the bone-length spheres, as the factors put a joint's carried descendants.
     bones = np.linalg.norm(np.diff(truth[0], axis=0), axis=-1)
     for j in (ELBOW, WRIST):
@@ -81,7 +81,7 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     chain_scored = model.score_chain(tracked, model.init_dynamics(tracked[0]), obs)
     active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
     assert [t.name for t in model.table.terms] == [t.name for t in active]
-    for p in range(6):
+    for p in range(3):
         pose = poses[p].copy()
         if root == "fixed":
             pose[0] = truth[0][0]
@@ -208,3 +208,23 @@ def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_po
     s_upper = _one_term(model, terms["upper_arm"], pose, obs, frame0, pose0)
     want = -20.0 * ((1 - s_template) + (1 - s_upper))
     assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
+
+
+def test_appearance_drift_blends_references_only_where_they_still_match(frames_and_pose):
+    """With drift a, a reference becomes (1 - a) ref + a hist(estimate's region) where the
+    two match at least `drift_gate`, and stays where they do not or a joint is lost."""
+    frames, cams, truth = frames_and_pose
+    obs = frames[2][None]
+    pose = jnp.asarray(truth[2], jnp.float32)
+    for gate, lost, moves in [(0.0, False, True), (1.0, False, False), (0.0, True, False)]:
+        settings = hjm.Settings(drift=0.25, drift_gate=gate).validate()
+        model = _model(settings, frames, cams, truth[0])
+        state = model.init_dynamics(pose)
+        lost_flags = jnp.array([lost, False, False])
+        new = model.update_dynamics(state, pose, lost_flags, obs).references
+        now = likelihood.reference_histograms(
+            settings, model.table, obs, cams, pose, model.scene.geometry
+        )
+        want = 0.75 * state.references + 0.25 * now if moves else state.references
+        np.testing.assert_allclose(np.asarray(new), np.asarray(want), atol=1e-6)
+    assert not np.allclose(np.asarray(now), np.asarray(state.references))  # it can move

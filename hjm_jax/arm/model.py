@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
 
-from hjm_jax.arm import likelihood, seeding
+from hjm_jax.arm import appearance, likelihood, seeding
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.data.calibration import Camera
@@ -111,12 +111,14 @@ def root_scale_tril(
 
 
 class ArmState(NamedTuple):
-    """What the arm model carries from frame to frame: the velocity model, and the
-    background model with the frames since its last refresh."""
+    """What the arm model carries from frame to frame: the velocity model, the background
+    model with the frames since its last refresh, and the reference histograms (the
+    scene's, drifting when `Settings.drift` > 0)."""
 
     velocity: VelocityState
     background: Frames
     age: Int[Array, ""]
+    references: Float[Array, "views references cells"]
 
 
 class ArmModel:
@@ -141,12 +143,16 @@ class ArmModel:
             init_velocity(estimates, self.settings.ar_history),
             self.scene.background,
             jnp.zeros((), jnp.int32),
+            self.scene.references,
         )
 
     def update_dynamics(self, state: ArmState, estimates, lost, obs) -> ArmState:
         velocity = self._update_velocity(state.velocity, estimates, lost)
+        state = state._replace(
+            velocity=velocity, references=self._drift(state.references, estimates, lost, obs)
+        )
         if not self.table.uses_background:
-            return state._replace(velocity=velocity)
+            return state
         age = state.age + 1
         refresh = age >= self.settings.background_every
         pose = self._arm_pose(estimates)
@@ -157,7 +163,24 @@ class ArmModel:
             ),
             lambda: state.background,
         )
-        return ArmState(velocity, background, jnp.where(refresh, 0, age))
+        return state._replace(background=background, age=jnp.where(refresh, 0, age))
+
+    def _drift(self, references, estimates, lost, obs):
+        """Appearance drift (Nummiaro et al. 2002): each reference region's histogram at this
+        frame's estimate is blended in at rate `drift`, where it still looks like the
+        reference (similarity >= `drift_gate`) and no joint is lost; otherwise the
+        reference stays."""
+        s = self.settings
+        if s.drift <= 0:
+            return references
+        pose = self._arm_pose(estimates)
+        now = likelihood.reference_histograms(
+            s, self.table, obs, self.scene.cameras, pose, self.scene.geometry
+        )
+        sim = appearance.bhattacharyya(now, references)
+        ok = (sim >= s.drift_gate) & ~jnp.any(lost)
+        blended = (1.0 - s.drift) * references + s.drift * now
+        return jnp.where(ok[..., None], blended, references)
 
     def _update_velocity(self, dynamics: VelocityState, estimates, lost) -> VelocityState:
         s = self.settings
@@ -216,7 +239,7 @@ class ArmModel:
             return x, zeros
         index, term = image
         cam = jax.tree.map(lambda a: a[0], self.scene.cameras)
-        reference = self.scene.references[0, self.table.reference_of[index]]
+        reference = dynamics.references[0, self.table.reference_of[index]]
         centre = parent_now[0] if parent_now is not None else self.scene.shoulder
         radius = self.scene.bones[arm_joint - 1]
         win = seeding.window(s, cam, obs[0], reference, centre, radius)
@@ -258,7 +281,7 @@ class ArmModel:
             rows[child] = sphere_project(moved, rows[parent], self.scene.bones[child - 1])
         return jnp.stack(rows)
 
-    def _scores(self, which, pose, obs, background, kind=None):
+    def _scores(self, which, pose, obs, state: ArmState, kind=None):
         s = self.scene
         return likelihood.term_scores(
             self.settings,
@@ -266,12 +289,12 @@ class ArmModel:
             which,
             obs,
             s.cameras,
-            s.references,
+            state.references,
             s.view_weights,
             pose,
             kind,
             s.geometry,
-            background,
+            state.background,
             s.templates,
         )
 
@@ -289,14 +312,14 @@ class ArmModel:
 
         def one(point):
             pose = self._pose_for(arm_joint, point, current, dynamics, reach)
-            return self._scores(which, pose, obs, dynamics.background)
+            return self._scores(which, pose, obs, dynamics)
 
         return self._fold(which, jax.vmap(one)(x))
 
     def score_chain(self, x, dynamics, obs) -> Scored:
         which = tuple(range(len(self.table.terms)))
         one = lambda pose: self._scores(  # noqa: E731
-            which, self._arm_pose(pose), obs, dynamics.background
+            which, self._arm_pose(pose), obs, dynamics
         )
         if x.shape[0] <= self.settings.block_size:
             scores = jax.vmap(one)(x)
