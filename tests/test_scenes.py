@@ -8,6 +8,7 @@ import pytest
 from helpers import random_camera
 
 from hjm_jax.app.cli import main
+from hjm_jax.data.calibration import project_points
 from hjm_jax.data.sequence import load_sequence
 from hjm_jax.scenes import motions
 from hjm_jax.scenes.render import ViewRenderer
@@ -173,3 +174,40 @@ def test_demo_end_to_end(tmp_path):
     (out / "mine.txt").write_text("keep")
     demo.run(out, frames=60, log=lines.append)
     assert (out / "mine.txt").read_text() == "keep"
+
+
+def test_realistic_synth_renders_a_small_subject_over_a_photograph(tmp_path, capsys):
+    """--realistic: cameras 3-5 m away with an ordinary lens, so the upper arm is 40-90 px
+    long at 640x480 (computed from the written camera and truth, not from the renderer), a
+    built-in photograph behind; photo:NAME picks one; bad values fail with one line."""
+    out = tmp_path / "r"
+    assert main(["synth", "gesture", "--realistic", "--frames", "4", "--out", str(out)]) == 0
+    seq = load_sequence(out)
+    cam = seq.cameras[0]
+    uv, _ = project_points(cam, seq.truth[0])
+    upper = np.linalg.norm(uv[1] - uv[0])
+    assert 35.0 <= upper <= 95.0
+    eye = -np.asarray(cam.R).T @ np.asarray(cam.t)
+    assert 2800.0 <= np.linalg.norm(seq.truth[0, 0] - eye) <= 5600.0
+    assert 600.0 <= cam.K[0][0] <= 900.0
+    frames = np.stack(list(seq.views[0].iter_frames()))
+    # A photograph, not the procedural background: compare with the same seed rendered over
+    # procedural clutter at the same distance.
+    other = tmp_path / "p"
+    argv = ["synth", "gesture", "--distance", "3000:5000", "--clothing", "plain"]
+    assert main([*argv, "--frames", "4", "--out", str(other)]) == 0
+    assert not np.array_equal(frames, np.stack(list(load_sequence(other).views[0].iter_frames())))
+    named = tmp_path / "n"
+    photo = ["--background", "photo:cat"]
+    assert main(["synth", "reach", "--frames", "3", *photo, "--out", str(named)]) == 0
+    capsys.readouterr()
+    for bad, says in [
+        (["--background", "photo:nope"], "no built-in photo 'nope'"),
+        (["--distance", "100"], "--distance"),
+        (["--distance", "4000:3000"], "--distance"),
+        (["--occluders", "-1"], "--occluders"),
+    ]:
+        assert main(["synth", "reach", "--frames", "3", *bad, "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0]
+        assert not (tmp_path / "x").exists()
