@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
 
@@ -143,17 +142,12 @@ def summary(rows) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "hjm-suite"))
-    p.add_argument("--views", type=int, default=1)
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=180)
+    suite.add_arguments(p)
     p.add_argument("--only", help="comma-separated configuration names")
     p.add_argument("--json")
     p.add_argument("--equal-time", action="store_true", help="layers against particles")
     args = p.parse_args(argv)
-    paths = suite.build(
-        Path(args.data), seeds=tuple(range(args.seeds)), views=(args.views,), frames=args.frames
-    )
+    paths = suite.from_arguments(args)
     if args.equal_time:
         configs = equal_time()
     else:

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import suite
@@ -26,10 +24,7 @@ from hjm_jax.tracking.diagnose import term_scores
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "hjm-suite"))
-    p.add_argument("--views", type=int, default=1)
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=180)
+    suite.add_arguments(p)
     p.add_argument("--paper", action="store_true", help="the seed's likelihood and estimate")
     p.add_argument(
         "--set",
@@ -43,9 +38,7 @@ def main(argv=None) -> None:
     for item in args.set:
         field, value = item.split("=", 1)
         settings = settings._replace(**{field: ast.literal_eval(value)})
-    paths = suite.build(
-        Path(args.data), seeds=tuple(range(args.seeds)), views=(args.views,), frames=args.frames
-    )
+    paths = suite.from_arguments(args)
     by_class: dict[str, dict[str, list]] = {}
     kinds = {t.name: t.kind for t in settings.terms}
     for path in paths:

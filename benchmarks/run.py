@@ -98,20 +98,24 @@ SETTINGS = {"paper": hjm.Settings.paper(), "default": hjm.Settings()}
 USE = {"settings": SETTINGS["paper"]}
 
 
-def time_filter(seq, packed, method, n, repeats, frames, root="fixed", settings=None):
-    """(compile s, [ms/frame per repeat]) of one chunk of `frames` frames on the device."""
+def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
+    """(start s, once): the start program's first call (compilation included) timed, and a
+    function timing one chunk of `frames` frames from the same initial state each call (the
+    first call compiles)."""
     settings = settings if settings is not None else USE["settings"]
     options = resolve(n, method, root, settings=settings, views=seq.num_views)
     static = programs.Static(options.settings.static(), method, options.chain, n)
-    cams = projection.stack(seq.cameras)
+    t0 = time.perf_counter()
     scene, state0 = programs.start_jit(
         jnp.asarray(packed[0]),
-        cams,
+        projection.stack(seq.cameras),
         jnp.asarray(seq.init, jnp.float32),
         jnp.asarray(seq.view_weights, jnp.float32),
         options.settings.traced(),
         static=static,
     )
+    jax.block_until_ready(state0)
+    start_s = time.perf_counter() - t0
     chunk = jnp.asarray(packed[1 : 1 + frames])
     ts = jnp.arange(1, 1 + frames, dtype=jnp.int32)
     valid = jnp.ones(frames, bool)
@@ -125,6 +129,12 @@ def time_filter(seq, packed, method, n, repeats, frames, root="fixed", settings=
         jax.block_until_ready(out)
         return time.perf_counter() - t0
 
+    return start_s, once
+
+
+def time_filter(seq, packed, method, n, repeats, frames, root="fixed", settings=None):
+    """(compile s, [ms/frame per repeat]) of one chunk of `frames` frames on the device."""
+    _, once = chunk_timer(seq, packed, method, n, frames, root, settings)
     compile_s = once()  # includes compilation
     return compile_s, [1000 * once() / frames for _ in range(repeats)]
 

@@ -9,6 +9,8 @@ motion, look, photograph crop and camera placement. Rendered once into a cache f
 
 from __future__ import annotations
 
+import argparse
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from hjm_jax.scenes.motions import built_in
 from hjm_jax.scenes.synth import synthesise
 
 MOTIONS = ("gesture", "reach", "throw", "box", "walk")
+DEFAULT_ROOT = Path(tempfile.gettempdir()) / "hjm-suite"
 JOINTS = ("shoulder", "elbow", "wrist")
 
 
@@ -56,6 +59,21 @@ def build(
     if not quiet:
         print(f"suite: {len(out)} sequences in {root} ({time.perf_counter() - t0:.0f} s)")
     return out
+
+
+def add_arguments(p: argparse.ArgumentParser, seeds: int = 3) -> None:
+    """The suite's options: cache folder, views, seeds per motion class, frames."""
+    p.add_argument("--data", default=str(DEFAULT_ROOT), help="the rendered suite's cache")
+    p.add_argument("--views", type=int, default=1)
+    p.add_argument("--seeds", type=int, default=seeds, help="seeds per motion class")
+    p.add_argument("--frames", type=int, default=180)
+
+
+def from_arguments(args: argparse.Namespace) -> list[Path]:
+    """The suite `add_arguments`'s options describe, rendered or found in its cache."""
+    return build(
+        Path(args.data), seeds=tuple(range(args.seeds)), views=(args.views,), frames=args.frames
+    )
 
 
 def errors(joints: np.ndarray, seq) -> dict:

@@ -137,7 +137,7 @@ def template_region(settings: Settings, uv, width, density: int = 1) -> Points:
 def edge_points(settings: Settings, uv, width):
     """Sample pairs straddling the limb's two long sides: (inner, outer) points (2, S) each,
     `edge_offset` widths either side of each side line, along the limb's middle."""
-    along, normal = _direction(uv)
+    _, normal = _direction(uv)
     d = uv[1] - uv[0]
     n = settings.samples_along
     t = 0.1 + 0.8 * (jnp.arange(n, dtype=jnp.float32) + 0.5) / n
@@ -172,9 +172,9 @@ def edge_scores(settings, frames, cameras, terms, pose, geometry):
     """(T, V) mean colour contrast across each limb's long sides, in [0, 1]: the distance
     between the colours just inside and just outside each side, over the largest possible
     (255 sqrt 3). A limb whose outline is in the image has edges there."""
-    uv, visible = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    uv, visible = project_pose(cameras, pose)
     widths = region_widths(settings, terms, cameras, pose, geometry)
-    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    sizes = view_sizes(cameras)
     num_views = uv.shape[0]
     out = []
     for i, t in enumerate(terms):
@@ -272,6 +272,16 @@ def _sample(
     return jnp.asarray(views), stack(xs), stack(ys), stack(ws)
 
 
+def project_pose(cameras: Camera, pose: Float[Array, "joints 3"]):
+    """Every joint's pixel position (V, J, 2) in every view, and whether it is visible."""
+    return jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+
+
+def view_sizes(cameras: Camera) -> Float[Array, "views 2"]:
+    """(width, height) of every view."""
+    return jnp.stack([cameras.width, cameras.height], axis=-1)
+
+
 def depths(cameras: Camera, pose: Float[Array, "joints 3"]) -> Float[Array, "views joints"]:
     """Each joint's depth along each view's optical axis, mm."""
     return jnp.einsum("vj,pj->vp", cameras.R[:, 2], pose) + cameras.t[:, 2][:, None]
@@ -309,11 +319,11 @@ def _histograms(
     visibility (every joint of the region in front of the camera). With `background`, also
     the same regions' histograms there, both over the samples where the background model is
     known (`KNOWN`)."""
-    uv, visible = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    uv, visible = project_pose(cameras, pose)
     kind = kind or settings.histogram
     widths = region_widths(settings, terms, cameras, pose, geometry)
     views, xs, ys, ws = _sample(settings, terms, uv, widths, density)
-    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    sizes = view_sizes(cameras)
     seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
     shape = (len(terms), uv.shape[0], -1)
     if background is not None:
@@ -369,10 +379,10 @@ def reference_templates(
 
 def _template_colours(settings, frames, cameras, terms, pose, geometry):
     """(T, V, S, 3) colours at the terms' template samples and (T, V, S) inside masks."""
-    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    uv, _ = project_pose(cameras, pose)
     widths = region_widths(settings, terms, cameras, pose, geometry)
     views, xs, ys, _ = _sample(settings, terms, uv, widths, 1)
-    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    sizes = view_sizes(cameras)
     colours, inside = appearance.region_colours(frames, sizes, views, xs, ys)
     shape = (len(terms), uv.shape[0], xs.shape[-1])
     return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
@@ -458,7 +468,7 @@ def refresh_background(
     geometry: Geometry,
 ) -> UInt32[Array, "views height width"]:
     """The background model with this frame's pixels wherever the estimated arm is not."""
-    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    uv, _ = project_pose(cameras, pose)
     margin = settings.background_margin * jnp.max(geometry.widths, axis=1) + 4.0
     _, height, width = frames.shape
     near = jax.vmap(lambda p, m: arm_mask(p, m, height, width))(uv, margin)
@@ -482,9 +492,9 @@ def measure_widths(
     """
     offsets = np.arange(0, 41, dtype=np.float32)  # px from the axis (0: the axis itself)
     offsets[0] = 0.5
-    uv, _ = jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
+    uv, _ = project_pose(cameras, pose)
     z = depths(cameras, pose)
-    sizes = jnp.stack([cameras.width, cameras.height], axis=-1)
+    sizes = view_sizes(cameras)
     n_along = settings.samples_along * REFERENCE_DENSITY
     num_views = uv.shape[0]
 

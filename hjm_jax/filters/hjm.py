@@ -63,7 +63,7 @@ def make_hjm_filter(
         )
         return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
 
-    def _anneal(model, j, x, base, correction, parent_now, current, state, obs, layer_keys):
+    def _anneal(j, x, base, correction, parent_now, current, state, obs, layer_keys):
         """Score, then `layers - 1` annealed layers (soften, resample, perturb with less
         noise, score again), as one loop whose body holds the factor once (it compiles
         once): on the first pass the move is skipped."""
@@ -121,7 +121,7 @@ def make_hjm_filter(
                 scored = model.score(j, x, current, state.dynamics, obs)
             else:
                 x, base, scored, correction = _anneal(
-                    model, j, x, base, correction, parent_now, current, state, obs, layer_keys
+                    j, x, base, correction, parent_now, current, state, obs, layer_keys
                 )
             ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
             logw, log_ev, ess_j = reweight(base, ll + correction)
