@@ -24,6 +24,7 @@ _LAZY = {
     "load_sequence": "hjm_jax.data.sequence",
     "load_camera": "hjm_jax.data.files",
     "evaluate": "hjm_jax.data.evaluation",
+    "load_settings": "hjm_jax.settings_file",
     "track": "hjm_jax.tracking.api",
     "track_batch": "hjm_jax.tracking.api",
 }
@@ -40,6 +41,7 @@ __all__ = [
     "evaluate",
     "load_camera",
     "load_sequence",
+    "load_settings",
     "track",
     "track_batch",
 ]

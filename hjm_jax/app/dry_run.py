@@ -1,0 +1,40 @@
+"""`hjm track --dry-run`: what a run would do, without tracking (no JAX)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hjm_jax.data.calibration import to_camera_frame
+from hjm_jax.settings_file import settings_to_toml
+from hjm_jax.tracking.options import RunOptions, memory_needed
+
+
+def describe(seq, options: RunOptions) -> str:
+    """The sequence's views, frames and size, the run's options and estimated memory, and the
+    resolved settings as a TOML file `--config` reads back."""
+    lines = [
+        f"# sequence {seq.name}: {seq.num_frames} frames, {seq.num_views} view(s), arm {seq.arm}"
+        + (", with truth" if seq.truth is not None else "")
+    ]
+    shoulder = np.asarray(seq.init[0], float)
+    for i, (view, cam) in enumerate(zip(seq.views, seq.cameras, strict=True)):
+        w, h = cam.size
+        depth = float(to_camera_frame(cam, shoulder)[2])
+        lines.append(
+            f"#   view {i}: {view.name}, {w}x{h} px, fx {cam.K[0, 0]:.1f}, "
+            f"shoulder {depth:.0f} mm in front of the camera"
+        )
+    need = memory_needed(
+        options.particles, options.method, options.root, options.settings, seq.num_views
+    )
+    h, w = seq.padded_shape
+    frames = options.chunk_size * seq.num_views * h * w * 4
+    lines += [
+        f"# method {options.method}, root {options.root}, N={options.particles} per joint, "
+        f"seed {options.seed}, {options.chunk_size} frames per chunk",
+        f"# estimated memory: {(need + frames) / 2**20:.0f} MiB "
+        f"(filter step {need / 2**20:.0f} MiB, frame chunk {frames / 2**20:.0f} MiB)",
+        "# resolved settings (a file --config reads):",
+        settings_to_toml(options.settings).rstrip("\n"),
+    ]
+    return "\n".join(lines)
