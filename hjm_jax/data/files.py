@@ -17,7 +17,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, camera_from_dict
+from hjm_jax.data.calibration import Camera
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
 
@@ -42,9 +42,12 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
 
 
-def load_camera(path: str | os.PathLike) -> Camera:
-    """Read and validate a camera.json (SPEC's form)."""
-    return camera_from_dict(read_json(path), str(path))
+def load_camera(path: str | os.PathLike, size: tuple[int, int] | None = None) -> Camera:
+    """Read and validate one view's calibration: SPEC's camera.json, or OpenCV FileStorage
+    YAML/XML by suffix (`size`, (width, height), fills in a missing image size there)."""
+    from hjm_jax.data import camera_files
+
+    return camera_files.load_camera(path, size)
 
 
 def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.ndarray:

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from hjm_jax.data.calibration import Camera, as_camera
-from hjm_jax.data.files import load_camera, load_init, natural_key, pose_from_init, read_joint_csv
+from hjm_jax.data.camera_files import sequence_cameras
+from hjm_jax.data.files import load_init, natural_key, pose_from_init, read_joint_csv
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
 
@@ -362,16 +363,8 @@ def is_sequence_folder(path: Path) -> bool:
     return (Path(path) / "init.json").is_file()
 
 
-def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
-    """Load a SPEC sequence folder (single view at its top, or `cam0/`, `cam1/`, ...)."""
-    folder = Path(path)
-    if arm not in ("right", "left"):
-        raise InputError(f"arm: must be 'right' or 'left', got {arm!r}")
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a folder")
-    if not (folder / "init.json").is_file():
-        raise InputError(f"{folder}: no init.json (not a sequence folder)")
-    init = load_init(folder / "init.json", arm)
+def view_folders(folder: Path) -> list[Path]:
+    """A sequence's view folders: `cam0/`, `cam1/`, ... in natural order, or the folder itself."""
     cams = sorted(
         (
             p
@@ -383,10 +376,40 @@ def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
     has_top = any((folder / n).exists() for n in VIDEO_NAMES) or (folder / "frames").exists()
     if cams and has_top:
         raise InputError(f"{folder}: holds both a top-level video (or frames/) and cam*/ folders")
-    view_dirs = cams or [folder]
-    views, cameras = [], []
+    return cams or [folder]
+
+
+def load_cameras(path: str | os.PathLike) -> tuple[list[str], list[Camera]]:
+    """The view names (`cam0`, ... ; a single view at the top is `cam0`) and cameras of a
+    sequence folder, which need not hold init.json yet (`hjm init`)."""
+    folder = Path(path)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder")
+    view_dirs = view_folders(folder)
+    sizes = []
     for d in view_dirs:
-        cameras.append(load_camera(d / "camera.json"))
-        views.append(_frame_source(d))
+        try:
+            h, w = _frame_source(d).shape
+            sizes.append((w, h))
+        except InputError:
+            sizes.append(None)  # no frames yet: the camera file must give the size
+    names = ["cam0"] if view_dirs == [folder] else [d.name for d in view_dirs]
+    return names, sequence_cameras(folder, view_dirs, sizes)
+
+
+def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
+    """Load a SPEC sequence folder (single view at its top, or `cam0/`, `cam1/`, ...)."""
+    folder = Path(path)
+    if arm not in ("right", "left"):
+        raise InputError(f"arm: must be 'right' or 'left', got {arm!r}")
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder")
+    if not (folder / "init.json").is_file():
+        raise InputError(f"{folder}: no init.json (not a sequence folder)")
+    init = load_init(folder / "init.json", arm)
+    view_dirs = view_folders(folder)
+    views = [_frame_source(d) for d in view_dirs]
+    sizes = [(v.shape[1], v.shape[0]) for v in views]
+    cameras = sequence_cameras(folder, view_dirs, sizes)
     truth = read_joint_csv(folder / "truth.csv", arm) if (folder / "truth.csv").exists() else None
     return Sequence(views, cameras, init, truth, arm, folder.name, folder)
