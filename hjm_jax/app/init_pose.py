@@ -1,0 +1,166 @@
+"""`hjm init`: the pose at frame 0 (init.json) from the joints' pixel positions.
+
+A joint clicked in two or more views is triangulated. A joint clicked in one view lies on
+that view's ray: the shoulder at `--shoulder-distance` from the camera centre, the elbow and
+the wrist where the ray meets the bone-length sphere around their parent (two meetings:
+`near` or `far` from the camera). NumPy and OpenCV only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hjm_jax.data.calibration import Camera
+from hjm_jax.data.files import read_json, write_json
+from hjm_jax.data.geometry import ray, ray_sphere, reproject, triangulate
+from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
+
+# Winter's anthropometric ratios (Biomechanics and Motor Control of Human Movement, table
+# 4.1): upper arm 0.186 and forearm 0.146 of body height; for a 1700 mm adult.
+DEFAULT_HEIGHT = 1700.0
+BONE_RATIOS = (0.186, 0.146)
+
+
+def parse_bones(text: str | None) -> tuple[float, float]:
+    if text is None:
+        return tuple(DEFAULT_HEIGHT * r for r in BONE_RATIOS)
+    try:
+        bones = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        bones = ()
+    if len(bones) != 2 or not all(50.0 <= b <= 1000.0 for b in bones):
+        raise InputError(f"--bones: must be UPPER_MM,FORE_MM, each 50-1000 mm, got {text!r}")
+    return bones
+
+
+def read_clicks(path: str, names: list[str], cameras: list[Camera], arm: str) -> dict:
+    """{joint: {view index: (u, v)}} from CLICKS.json, checked against the views and images."""
+    data = read_json(path)
+    if not isinstance(data, dict) or not data:
+        raise InputError(f'{path}: expected an object of views, e.g. {{"cam0": {{...}}}}')
+    joints = joint_names(arm)
+    clicks: dict[str, dict[int, np.ndarray]] = {j: {} for j in joints}
+    for view, points in data.items():
+        if view not in names:
+            raise InputError(
+                f"{path}: no view {view!r} in the sequence (views: {', '.join(names)})"
+            )
+        if not isinstance(points, dict):
+            raise InputError(f"{path}: {view} must map joint names to [u, v]")
+        i = names.index(view)
+        w, h = cameras[i].size
+        for joint, uv in points.items():
+            if joint not in joints:
+                raise InputError(
+                    f"{path}: {view}: unknown joint {joint!r} (want {', '.join(joints)})"
+                )
+            try:
+                uv = np.asarray(uv, np.float64)
+            except (TypeError, ValueError):
+                uv = np.zeros(0)
+            if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+                raise InputError(f"{path}: {view}: {joint} must be [u, v] pixels")
+            if not (-0.5 <= uv[0] <= w - 0.5 and -0.5 <= uv[1] <= h - 0.5):
+                raise InputError(
+                    f"{path}: {view}: {joint} at ({uv[0]:g}, {uv[1]:g}) is outside the "
+                    f"{w}x{h} image"
+                )
+            clicks[joint][i] = uv
+    for joint in joints:
+        if not clicks[joint]:
+            raise InputError(f"{path}: {joint} is not given in any view")
+    return clicks
+
+
+def solve_pose(
+    clicks: dict,
+    cameras: list[Camera],
+    names: list[str],
+    arm: str,
+    bones: tuple[float, float],
+    shoulder_distance: float | None,
+    branches: tuple[str, str],
+    where: str = "--pixels",
+) -> np.ndarray:
+    """(3, 3) pose from the clicks: triangulated where seen twice, else on the ray."""
+    joints = joint_names(arm)
+    pose = np.zeros((3, 3))
+    for j, joint in enumerate(joints):
+        seen = clicks[joint]
+        if len(seen) >= 2:
+            views = sorted(seen)
+            pose[j] = triangulate([cameras[i] for i in views], [seen[i] for i in views])
+            continue
+        ((i, uv),) = seen.items()
+        origin, direction = ray(cameras[i], uv)
+        if j == 0:
+            if shoulder_distance is None:
+                raise InputError(
+                    f"--shoulder-distance: {joint} is given in one view only ({names[i]}); "
+                    "give its distance from that camera in mm"
+                )
+            pose[0] = origin + shoulder_distance * direction
+            continue
+        bone, parent = bones[j - 1], pose[j - 1]
+        near, far, gap = ray_sphere(origin, direction, parent, bone)
+        if gap > 0:
+            raise InputError(
+                f"{where}: {names[i]}: the ray through {joint} misses the {bone:.0f} mm sphere "
+                f"around {joints[j - 1]} by {gap:.0f} mm (check the clicks, --bones, "
+                "--shoulder-distance)"
+            )
+        s = near if branches[j - 1] == "near" else far
+        if s <= 0:
+            raise InputError(f"{where}: {names[i]}: {joint} would lie behind the camera")
+        pose[j] = origin + s * direction
+    return pose
+
+
+def reprojection(pose: np.ndarray, clicks: dict, cameras: list[Camera], arm: str) -> list:
+    """Mean pixel error per view over the joints clicked in it (None where none is)."""
+    joints = joint_names(arm)
+    out = []
+    for i, cam in enumerate(cameras):
+        errs = [
+            float(np.linalg.norm(reproject(cam, pose[j]) - clicks[n][i]))
+            for j, n in enumerate(joints)
+            if i in clicks[n]
+        ]
+        out.append(float(np.mean(errs)) if errs else None)
+    return out
+
+
+def run(args: Any) -> int:
+    from hjm_jax.app.cli import output_file
+    from hjm_jax.data.sequence import load_cameras
+
+    if not args.pixels:
+        raise InputError("--pixels: a CLICKS.json of the joints' pixel positions is required")
+    seq = Path(args.seq)
+    bones = parse_bones(args.bones)
+    names, cameras = load_cameras(seq)
+    out = output_file(args.out or str(seq / "init.json"), "--out", [Path(args.pixels)])
+    if out.exists() and not args.force:
+        raise InputError(f"--out {out}: exists; give --force to replace it")
+    clicks = read_clicks(args.pixels, names, cameras, args.arm)
+    pose = solve_pose(
+        clicks, cameras, names, args.arm, bones, args.shoulder_distance, (args.elbow, args.wrist)
+    )
+    errors = reprojection(pose, clicks, cameras, args.arm)
+    joints = joint_names(args.arm)
+    write_json(out, {n: [round(float(v), 3) for v in pose[j]] for j, n in enumerate(joints)})
+    for j, n in enumerate(joints):
+        how = "triangulated" if len(clicks[n]) >= 2 else f"on the ray of {names[min(clicks[n])]}"
+        x, y, z = pose[j]
+        print(f"{n:<16} [{x:9.1f}, {y:9.1f}, {z:9.1f}] mm  ({how})")
+    lengths = [np.linalg.norm(pose[1] - pose[0]), np.linalg.norm(pose[2] - pose[1])]
+    print(f"upper arm {lengths[0]:.0f} mm, forearm {lengths[1]:.0f} mm")
+    for name, e in zip(names, errors, strict=True):
+        if e is not None:
+            print(f"{name}: reprojection error {e:.2f} px")
+    print(f"wrote {out}")
+    return 0
