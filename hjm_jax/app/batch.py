@@ -15,7 +15,7 @@ import numpy as np
 
 from hjm_jax.app import distributed
 from hjm_jax.app.distributed import ProcessGroup
-from hjm_jax.data.files import atomic_output, check_output_folder, natural_key
+from hjm_jax.data.files import atomic_output, check_output_folder, natural_key, read_joint_csv
 from hjm_jax.data.sequence import is_sequence_folder, load_sequence
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
@@ -53,14 +53,18 @@ def run_batch(
     root: str = "tracked",
     arm: str = "right",
     seed: int = 0,
+    settings=None,
     batch_size: int = 8,
+    resume: bool = False,
     progress: bool = False,
     group: ProcessGroup = distributed.ONE_PROCESS,
 ) -> int:
     """Track every sequence under `folder` into `out`; returns the exit status (0 or 2).
 
     With several processes (`group`), each tracks its share and writes its own tracks;
-    process 0 writes the summary of all of them.
+    process 0 writes the summary of all of them. With `resume`, a sequence whose track in
+    `out` is already complete (one row per frame) is not tracked again; its summary row is
+    read off that file, as every row is, so the summary equals an uninterrupted run's.
     """
     from hjm_jax.tracking.options import check_options
 
@@ -75,9 +79,9 @@ def run_batch(
         mine = group.share(list(zip(names, seq_dirs, strict=True)))
         rows: list = []
         failed: list[tuple[str, str]] = []
-        opts = dict(particles=particles, method=method, root=root, seed=seed)
+        opts = dict(particles=particles, method=method, root=root, seed=seed, settings=settings)
         try:
-            _track_share(folder, out, mine, arm, batch_size, progress, opts, rows, failed)
+            _track_share(folder, out, mine, arm, batch_size, resume, progress, opts, rows, failed)
         except KeyboardInterrupt:
             print(
                 f"hjm batch: interrupted; {len(rows)} of {len(mine)} tracks written "
@@ -102,18 +106,47 @@ def run_batch(
     return 2 if failed else 0
 
 
-def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, failed):
+def complete_track(path: Path, seq, arm: str) -> np.ndarray | None:
+    """The track at `path` if it is a whole track of `seq` (its header, one row per frame),
+    else None."""
+    if not path.is_file():
+        return None
+    try:
+        joints = read_joint_csv(path, arm)
+    except InputError:
+        return None
+    return joints if joints.shape[0] == seq.num_frames else None
+
+
+def _summary_row(name: str, path: Path, seq, arm: str):
+    """A summary row from the track as written (so a resumed run's rows equal a whole run's)."""
+    from hjm_jax.data.evaluation import evaluate
+
+    joints = read_joint_csv(path, arm)
+    return (
+        name,
+        seq.num_frames,
+        evaluate(joints, seq.truth, arm=arm) if seq.truth is not None else None,
+    )
+
+
+def _track_share(folder, out, share, arm, batch_size, resume, progress, opts, rows, failed):
     """Load, track and write `share` ((name, folder) pairs), adding to `rows` (written,
     to summarise) and `failed` as it goes."""
     loaded = []
     for name, d in share:
         try:
-            loaded.append((name, d, load_sequence(d, arm=arm)))
+            seq = load_sequence(d, arm=arm)
         except InputError as e:
             failed.append((name, str(e)))
             print(f"hjm: {e}", file=sys.stderr)
+            continue
+        path = output_path(folder, d, out)
+        if resume and complete_track(path, seq, arm) is not None:
+            rows.append(_summary_row(name, path, seq, arm))
+            continue
+        loaded.append((name, d, seq))
     out.mkdir(parents=True, exist_ok=True)
-    from hjm_jax.data.evaluation import evaluate
     from hjm_jax.tracking.api import track, track_batch
 
     bar = None
@@ -149,8 +182,7 @@ def _track_share(folder, out, share, arm, batch_size, progress, opts, rows, fail
                 path = output_path(folder, d, out)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tr.save(path)
-                ev = evaluate(tr, s.truth) if s.truth is not None else None
-                rows.append((name, s.num_frames, ev))
+                rows.append(_summary_row(name, path, s, arm))
     finally:
         if bar is not None:
             bar.close()

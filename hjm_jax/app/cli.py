@@ -4,6 +4,7 @@ stderr line and exit status 2."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -60,50 +61,99 @@ def _positive(text: str) -> float:
 
 
 def _add_tracking_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--particles", type=_whole("--particles"), default=200)
-    p.add_argument("--method", choices=("hjm", "naive"), default="hjm")
-    p.add_argument("--root", choices=("tracked", "fixed"), default="tracked")
-    p.add_argument("--arm", choices=("right", "left"), default="right")
-    p.add_argument("--seed", type=_whole("--seed", 0), default=0)
+    p.add_argument(
+        "--particles", type=_whole("--particles"), default=200, help="N, particles per joint"
+    )
+    p.add_argument(
+        "--method",
+        choices=("hjm", "naive"),
+        default="hjm",
+        help="the HJM filter, or the naive filter over the joint state (N^K particles)",
+    )
+    p.add_argument(
+        "--root",
+        choices=("tracked", "fixed"),
+        default="tracked",
+        help="track the shoulder, or keep it at its initial position",
+    )
+    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument("--seed", type=_whole("--seed", 0), default=0, help="random seed")
+    p.add_argument(
+        "--config",
+        metavar="SETTINGS.toml",
+        help="filter settings: any field of hjm.Settings by name (README: Settings files)",
+    )
+
+
+class _Help(argparse.HelpFormatter):
+    """Help that shows each option's default (where it has one worth showing)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "%(default)" not in text
+            and default not in (None, False, argparse.SUPPRESS)
+            and action.option_strings
+        ):
+            text += " (default: %(default)s)"
+        return text
 
 
 def build_parser() -> argparse.ArgumentParser:
     from hjm_jax import __version__
 
     parser = _Parser(
-        prog="hjm", description="3D arm tracking with the Hierarchy Joint Model filter"
+        prog="hjm",
+        description="3D arm tracking with the Hierarchy Joint Model filter",
+        formatter_class=_Help,
     )
     parser.add_argument("--version", action="version", version=f"hjm_jax {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
-    p = sub.add_parser("track", help="track a sequence folder")
-    p.add_argument("seq")
-    p.add_argument("--out", required=True)
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=text, description=text, formatter_class=_Help)
+
+    p = command("track", "track a sequence folder")
+    p.add_argument("seq", metavar="SEQ", help="the sequence folder (holding init.json)")
+    p.add_argument("--out", metavar="TRACK.csv", help="the track to write (required)")
     _add_tracking_options(p)
-    p.add_argument("--overlay")
-    p.add_argument("--info")
+    p.add_argument("--overlay", metavar="OUT.mp4", help="a video of the track over view 0")
+    p.add_argument("--info", metavar="INFO.json", help="per-frame diagnostics to write")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the resolved settings, the views, frames, size and estimated memory; "
+        "track nothing",
+    )
 
-    p = sub.add_parser("eval", help="compare a track with ground truth")
-    p.add_argument("track")
-    p.add_argument("truth")
-    p.add_argument("--camera")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--arm", choices=("right", "left"), default="right")
+    p = command("eval", "compare a track with ground truth")
+    p.add_argument("track", metavar="TRACK.csv", help="the track")
+    p.add_argument("truth", metavar="TRUTH.csv", help="the ground truth")
+    p.add_argument(
+        "--camera",
+        metavar="CAMERA",
+        help="a camera file: also the errors in its frame and in pixels",
+    )
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
 
-    p = sub.add_parser("synth", help="render a motion into a sequence folder with ground truth")
-    p.add_argument("motion", nargs="?")
-    p.add_argument("--out")
-    p.add_argument("--views", type=_whole("--views"), default=1)
-    p.add_argument("--seed", type=_whole("--seed", 0), default=0)
-    p.add_argument("--fps", type=_positive, default=60.0)
-    p.add_argument("--frames", type=_whole("--frames", 2), default=300)
+    p = command("synth", "render a motion into a sequence folder with ground truth")
+    p.add_argument("motion", nargs="?", metavar="MOTION", help="a built-in name or a motion file")
+    p.add_argument("--out", metavar="SEQ", help="the sequence folder to write (required)")
+    p.add_argument("--views", type=_whole("--views"), default=1, help="cameras")
+    p.add_argument("--seed", type=_whole("--seed", 0), default=0, help="random seed")
+    p.add_argument("--fps", type=_positive, default=60.0, help="frame rate of the motion")
+    p.add_argument(
+        "--frames", type=_whole("--frames", 2), default=300, help="frames of a built-in motion"
+    )
     p.add_argument(
         "--background",
         metavar="IMAGE",
         help="an image file; 'photo' (a built-in photograph per view) or 'photo:NAME' "
-        "(see --list); default: procedural clutter",
+        "(see --list) (default: procedural clutter)",
     )
-    p.add_argument("--arm", choices=("right", "left"), default="right")
+    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
     p.add_argument(
         "--distance",
         type=_range_mm,
@@ -129,23 +179,85 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--list", action="store_true", help="list the built-in motions and photos")
 
-    p = sub.add_parser("batch", help="track every sequence folder under ROOT")
-    p.add_argument("root_dir", metavar="ROOT")
-    p.add_argument("--out", required=True)
+    p = command("batch", "track every sequence folder under ROOT")
+    p.add_argument("root_dir", metavar="ROOT", help="a folder of sequence folders, or one")
+    p.add_argument("--out", metavar="DIR", required=True, help="the folder to write tracks into")
     _add_tracking_options(p)
-    p.add_argument("--batch-size", type=_whole("--batch-size"), default=8)
+    p.add_argument(
+        "--batch-size", type=_whole("--batch-size"), default=8, help="sequences tracked at once"
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the complete tracks already in DIR and track only the rest",
+    )
     g = p.add_argument_group("several processes (jax.distributed; see README)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
-    g.add_argument("--num-processes", type=_whole("--num-processes"))
-    g.add_argument("--process-id", type=_whole("--process-id", 0))
+    g.add_argument("--num-processes", type=_whole("--num-processes"), help="processes in all")
+    g.add_argument("--process-id", type=_whole("--process-id", 0), help="this process's rank")
     g.add_argument(
         "--distributed",
         action="store_true",
         help="find the processes from the cluster (SLURM, MPI)",
     )
 
-    p = sub.add_parser("demo", help="render, track and evaluate the embedded default")
-    p.add_argument("--out", default="hjm-demo")
+    p = command("calibrate", "calibrate cameras from videos of a checkerboard")
+    p.add_argument(
+        "inputs",
+        nargs="*",
+        metavar="INPUT",
+        help="one per camera: a video or a folder of images, taken at the same moments",
+    )
+    p.add_argument(
+        "--board",
+        metavar="checkerboard:COLSxROWS:SQUARE_MM",
+        help="the board: inner corners across and down, and the square's side in mm (required)",
+    )
+    p.add_argument("--out", metavar="DIR", help="the folder to write cameras into (required)")
+    p.add_argument(
+        "--max-frames",
+        type=_whole("--max-frames", 4),
+        default=40,
+        help="board views used per camera for its intrinsics (spread over the input)",
+    )
+    p.add_argument(
+        "--format",
+        choices=("json", "opencv", "anipose"),
+        default="json",
+        help="also write OpenCV FileStorage camera.yaml files, or aniposelib's "
+        "calibration.toml (camera.json is always written)",
+    )
+
+    p = command("init", "write init.json from the joints' pixel positions in frame 0")
+    p.add_argument("seq", metavar="SEQ", help="the sequence folder (its cameras are read)")
+    p.add_argument(
+        "--pixels",
+        metavar="CLICKS.json",
+        help='{"cam0": {"right_shoulder": [u, v], ...}, ...} (required)',
+    )
+    p.add_argument(
+        "--bones",
+        metavar="UPPER_MM,FORE_MM",
+        help="bone lengths for joints seen in one view (default: 300,260, an adult's)",
+    )
+    p.add_argument(
+        "--shoulder-distance",
+        type=_positive,
+        metavar="MM",
+        help="the shoulder's distance from the camera, when only one view sees it",
+    )
+    p.add_argument(
+        "--elbow", choices=("near", "far"), default="near", help="the elbow's depth branch"
+    )
+    p.add_argument(
+        "--wrist", choices=("near", "far"), default="near", help="the wrist's depth branch"
+    )
+    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument("--out", metavar="INIT.json", help="where to write (default: SEQ/init.json)")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+
+    p = command("demo", "render, track and evaluate the embedded default")
+    p.add_argument("--out", default="hjm-demo", metavar="DIR", help="the folder to write into")
     return parser
 
 
@@ -203,19 +315,38 @@ class _Progress:
             self.bar.close()
 
 
+def _settings(args):
+    """The --config file's settings, or None (the defaults)."""
+    if not args.config:
+        return None
+    from hjm_jax.settings_file import load_settings
+
+    return load_settings(args.config)
+
+
 def cmd_track(args) -> int:
     from hjm_jax.data.sequence import load_sequence
     from hjm_jax.tracking.options import check_options, resolve
 
     seq_dir = Path(args.seq)
     inputs = sequence_inputs(seq_dir)
-    out = output_file(args.out, "--out", inputs)
+    if not args.out and not args.dry_run:
+        raise InputError("--out: the track to write is required")
+    out = output_file(args.out, "--out", inputs) if args.out else None
     overlay = output_file(args.overlay, "--overlay", inputs) if args.overlay else None
     info = output_file(args.info, "--info", inputs) if args.info else None
     _distinct({"--out": out, "--overlay": overlay, "--info": info})
     check_options(args.particles, args.method, args.root, args.seed)  # before reading frames
+    settings = _settings(args)
     seq = load_sequence(seq_dir, arm=args.arm)
-    options = resolve(args.particles, args.method, args.root, args.seed, views=seq.num_views)
+    options = resolve(
+        args.particles, args.method, args.root, args.seed, settings, views=seq.num_views
+    )
+    if args.dry_run:
+        from hjm_jax.app.dry_run import describe
+
+        print(describe(seq, options))
+        return 0
 
     from hjm_jax.data.evaluation import evaluate, format_table
     from hjm_jax.tracking.api import track_with
@@ -319,6 +450,7 @@ def cmd_batch(args) -> int:
     from hjm_jax.app.batch import run_batch
     from hjm_jax.app.distributed import process_group
 
+    settings = _settings(args)
     group = process_group(args.coordinator, args.num_processes, args.process_id, args.distributed)
     return run_batch(
         Path(args.root_dir),
@@ -328,10 +460,24 @@ def cmd_batch(args) -> int:
         root=args.root,
         arm=args.arm,
         seed=args.seed,
+        settings=settings,
         batch_size=args.batch_size,
+        resume=args.resume,
         progress=sys.stderr.isatty(),
         group=group,
     )
+
+
+def cmd_calibrate(args) -> int:
+    from hjm_jax.app.calibrate import run
+
+    return run(args)
+
+
+def cmd_init(args) -> int:
+    from hjm_jax.app.init_pose import run
+
+    return run(args)
 
 
 def cmd_demo(args) -> int:
@@ -346,6 +492,8 @@ COMMANDS = {
     "eval": cmd_eval,
     "synth": cmd_synth,
     "batch": cmd_batch,
+    "calibrate": cmd_calibrate,
+    "init": cmd_init,
     "demo": cmd_demo,
 }
 
@@ -376,9 +524,7 @@ def main(argv: Seq[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if args.command is None:
-            raise InputError(
-                "a command is needed: track, eval, synth, batch, demo (see hjm --help)"
-            )
+            raise InputError("a command is needed: " + ", ".join(COMMANDS) + " (see hjm --help)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # library warnings never reach the user's terminal
             return COMMANDS[args.command](args)
@@ -388,6 +534,10 @@ def main(argv: Seq[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hjm: interrupted; nothing written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # output piped into `head` and the like: stop quietly
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - no flush error at exit
+        return 0
 
 
 if __name__ == "__main__":
