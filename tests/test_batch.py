@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -258,3 +259,43 @@ def test_chunk_and_batch_sizes_must_be_positive_whole_numbers(seqs, bad):
         hjm.track(seqs[0], particles=10, chunk_size=bad)
     with pytest.raises(hjm.InputError, match="--batch-size: must be a positive whole number"):
         hjm.track_batch(seqs, particles=10, batch_size=bad)
+
+
+def test_resume_finishes_a_killed_run_with_the_same_summary(tmp_path, scene_sequence):
+    """`hjm batch` killed (SIGKILL) after its first track, then run again with --resume:
+    the tracks already written are kept as they are, an incomplete one is redone, and the
+    summary equals an uninterrupted run's byte for byte."""
+    frames, cam, truth = scene_sequence
+    root = tmp_path / "data"
+    for i, n in enumerate((10, 12, 9, 11)):
+        make_folder(root / f"s{i}", frames[:n], cam, truth[:n])
+    opts = ["--particles", "20", "--root", "fixed", "--batch-size", "1"]
+    whole = tmp_path / "whole"
+    assert main(["batch", str(root), "--out", str(whole), *opts]) == 0
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
+    proc = subprocess.Popen(
+        [*cmd, "batch", str(root), "--out", str(out), *opts],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "s0.csv").exists() and proc.poll() is None:
+            assert time.monotonic() < deadline, "no track written in 300 s"
+            time.sleep(0.05)
+        proc.kill()
+    finally:
+        proc.wait(timeout=60)
+    assert (out / "s0.csv").exists() and not (out / "hjm-batch-summary.csv").exists()
+    kept = {p.name: p.stat().st_mtime_ns for p in out.glob("s*.csv")}
+    # a track cut short (as by a full disk outside the atomic write) is not complete
+    (out / "s3.csv").write_text((whole / "s3.csv").read_text().splitlines()[0] + "\n0,1,2,3\n")
+    kept.pop("s3.csv", None)
+    assert main(["batch", str(root), "--out", str(out), *opts, "--resume"]) == 0
+    for name, mtime in kept.items():
+        assert (out / name).stat().st_mtime_ns == mtime  # kept, not tracked again
+    for i in range(4):
+        assert (out / f"s{i}.csv").read_bytes() == (whole / f"s{i}.csv").read_bytes()
+    for summary in ("hjm-batch-summary.csv", "hjm-batch-summary.md"):
+        assert (out / summary).read_bytes() == (whole / summary).read_bytes()

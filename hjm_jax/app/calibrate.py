@@ -118,11 +118,19 @@ class Intrinsics(NamedTuple):
 
 
 def calibrate_intrinsics(
-    corners: dict[int, np.ndarray], frames: list[int], board: Board, size: tuple[int, int]
+    corners: dict[int, np.ndarray],
+    frames: list[int],
+    board: Board,
+    size: tuple[int, int],
+    k3: bool = False,
 ) -> Intrinsics:
+    """OpenCV's calibration: K (zero skew) and k1, k2, p1, p2 (and k3 when `k3`: for wide
+    lenses; with an ordinary lens and boards that do not reach the image's corners it
+    overfits, 0.9-1.3 where the truth was 0 on rendered boards, 9-14 px off at the edges)."""
     obj = [board.corners().astype(np.float32)] * len(frames)
     img = [corners[f].astype(np.float32) for f in frames]
-    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, None, None)
+    flags = 0 if k3 else cv2.CALIB_FIX_K3
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
     return Intrinsics(K.astype(np.float64), dist.reshape(-1)[:5].astype(np.float64), float(rms))
 
 
@@ -238,9 +246,10 @@ def _rotations(rvecs: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * kx + (1 - c) * kx @ kx
 
 
-def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int):
-    """Refine intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3), camera poses and board poses
-    (the first frame's board stays the world) by sparse robust least squares."""
+def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int, k3=False):
+    """Refine intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, and k3 when `k3`), camera poses
+    and board poses (the first frame's board stays the world) by sparse robust least
+    squares."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
 
@@ -295,17 +304,28 @@ def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int):
             c0 = ni + nc + 6 * fidx[f]
             sparsity[rows, c0 : c0 + 6] = 1
     x0 = pack(intr, cams, boards)
+    free = np.ones(x0.size, bool)
+    if not k3:
+        free[8:ni:9] = False  # k3 stays 0
+
+    def free_residuals(z):
+        x = x0.copy()
+        x[free] = z
+        return residuals(x)
+
     fit = least_squares(
-        residuals,
-        x0,
-        jac_sparsity=sparsity,
+        free_residuals,
+        x0[free],
+        jac_sparsity=sparsity.tocsc()[:, np.flatnonzero(free)],
         method="trf",
         x_scale="jac",
         loss="soft_l1",
         f_scale=1.0,
         max_nfev=100,
     )
-    it, (cr, ct), _ = unpack(fit.x)
+    x = x0.copy()
+    x[free] = fit.x
+    it, (cr, ct), _ = unpack(x)
     r = fit.fun.reshape(-1, 2)
     cameras, rms = [], []
     order = np.array([i for i, _ in obs for _ in range(n)])
@@ -318,7 +338,11 @@ def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int):
 
 
 def calibrate(
-    sources: list, board: Board, max_frames: int = 40, names: list[str] | None = None
+    sources: list,
+    board: Board,
+    max_frames: int = 40,
+    names: list[str] | None = None,
+    k3: bool = False,
 ) -> tuple[list[Camera], list[dict]]:
     """Cameras (SPEC's convention) and a report entry per camera from board videos."""
     names = names or [f"INPUT {i + 1}" for i in range(len(sources))]
@@ -336,7 +360,7 @@ def calibrate(
     intr, used = [], []
     for c, size in zip(corners, sizes, strict=True):
         chosen = spread(sorted(c), max_frames)
-        intr.append(calibrate_intrinsics(c, chosen, board, size))
+        intr.append(calibrate_intrinsics(c, chosen, board, size, k3))
         used.append(chosen)
     if len(sources) == 1:
         first = min(corners[0])
@@ -352,7 +376,7 @@ def calibrate(
     kept = [
         {f: a[f] for f in a if f in keep or f in set(u)} for a, u in zip(aligned, used, strict=True)
     ]
-    cameras, rms = bundle_adjust(cams, boards, kept, intr, board, sizes, first)
+    cameras, rms = bundle_adjust(cams, boards, kept, intr, board, sizes, first, k3)
     report = [{"reprojection_px": e, "frames_used": len(k)} for e, k in zip(rms, kept, strict=True)]
     return cameras, report
 
@@ -366,7 +390,8 @@ def run(args: Any) -> int:
     out = Path(args.out)
     check_output_folder(out)
     sources = [frame_source(Path(p)) for p in args.inputs]
-    cameras, report = calibrate(sources, board, args.max_frames, [str(p) for p in args.inputs])
+    names = [str(p) for p in args.inputs]
+    cameras, report = calibrate(sources, board, args.max_frames, names, args.k3)
     out.mkdir(parents=True, exist_ok=True)
     several = len(cameras) > 1
     names = [f"cam{i}" for i in range(len(cameras))]

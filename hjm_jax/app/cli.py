@@ -221,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="board views used per camera for its intrinsics (spread over the input)",
     )
     p.add_argument(
+        "--k3",
+        action="store_true",
+        help="also estimate the distortion's k3 (wide lenses; boards must reach the corners)",
+    )
+    p.add_argument(
         "--format",
         choices=("json", "opencv", "anipose"),
         default="json",

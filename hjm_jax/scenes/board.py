@@ -97,15 +97,16 @@ def rig(views: int, rng: np.random.Generator, width: int = 640, height: int = 48
 
 
 def board_poses(board: Board, frames: int, rng: np.random.Generator) -> list[tuple]:
-    """World poses (R, t) (board -> world) of a board waved around the origin, facing -y (the
-    cameras), tilted up to 40 degrees and turned in its plane up to 30 degrees."""
+    """World poses (R, t) (board -> world) of a board waved around the origin (its centre
+    within 450 mm across, 320 mm up or down, 250 mm nearer or farther: into the images'
+    corners), facing -y (the cameras), tilted up to 40 degrees, turned in its plane up to 30."""
     centre = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square
     poses = []
     facing = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # board z -> +y
     for _ in range(frames):
         tilt = rodrigues(np.deg2rad(np.r_[rng.uniform(-40, 40, 2), rng.uniform(-30, 30)]))
         R = facing @ tilt
-        offset = rng.uniform([-250, -150, -200], [250, 250, 200])
+        offset = rng.uniform([-450, -250, -320], [450, 250, 320])
         poses.append((R, offset - R @ centre))
     return poses
 
@@ -116,7 +117,7 @@ def camera_pose(camera: Camera, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarra
 
 
 def write_board_videos(
-    folder: Path, cameras: list[Camera], board: Board, poses: list[tuple]
+    folder: Path, cameras: list[Camera], board: Board, poses: list[tuple], supersample: int = 3
 ) -> list[Path]:
     """One folder of PNG frames per camera (`folder/camK/0.png`, ...): `hjm calibrate`'s input."""
     from hjm_jax.data.opencv import cv2
@@ -125,9 +126,60 @@ def write_board_videos(
     for k, cam in enumerate(cameras):
         d = folder / f"cam{k}"
         d.mkdir(parents=True, exist_ok=True)
-        rays = pixel_rays(cam)
+        rays = pixel_rays(cam, supersample)
         for i, (R, t) in enumerate(poses):
-            img = render(cam, board, *camera_pose(cam, R, t), rays=rays)
+            img = render(cam, board, *camera_pose(cam, R, t), supersample, rays)
             cv2.imwrite(str(d / f"{i}.png"), img[..., ::-1])
         out.append(d)
+    return out
+
+
+def calibration_errors(
+    truth: list[Camera], found: list[Camera], board: Board, first_pose: tuple
+) -> list[dict]:
+    """How far calibrated cameras are from the cameras the boards were rendered through.
+
+    Per camera: `intrinsics_px`, the largest pixel distance, over the central 80 % of the
+    image, between where the true and the found intrinsics and distortion put the same
+    ray; `rotation_deg` and `position_mm`, the camera's pose in the world the calibration
+    chose (the board of `first_pose`, board -> true world, numbered from whichever of its
+    four corners the detector started at), against the truth in that world.
+    """
+    w, h = truth[0].size
+    u, v = np.meshgrid(np.linspace(0.1 * w, 0.9 * w, 17), np.linspace(0.1 * h, 0.9 * h, 13))
+    grid = np.stack([u.ravel(), v.ravel()], 1)
+    # The world each corner numbering defines: board frames turned about the grid's centre.
+    span = np.array([(board.cols - 1) * board.square, (board.rows - 1) * board.square, 0.0])
+    flips = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
+    worlds = []
+    for F in flips:
+        offset = 0.5 * span - F @ (0.5 * span)
+        R, t = first_pose[0] @ F, first_pose[0] @ offset + first_pose[1]  # numbered board -> world
+        worlds.append((R, t))
+    best = min(
+        worlds,
+        key=lambda wt: (
+            np.linalg.norm(found[0].R - truth[0].R @ wt[0])
+            + np.linalg.norm(found[0].t - (truth[0].R @ wt[1] + truth[0].t)) / 1000.0
+        ),
+    )
+    out = []
+    for c, e in zip(truth, found, strict=True):
+        xy = normalised(c, grid)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], 1)
+        ident = Camera(e.K, e.dist, np.eye(3), np.zeros(3), *e.size)
+        from hjm_jax.data.calibration import project_points
+
+        uv, _ = project_points(ident, rays)
+        R_true = c.R @ best[0]
+        t_true = c.R @ best[1] + c.t
+        cos = (np.trace(R_true.T @ np.asarray(e.R)) - 1.0) / 2.0
+        centre_true, centre_found = -R_true.T @ t_true, -np.asarray(e.R).T @ np.asarray(e.t)
+        out.append(
+            {
+                "intrinsics_px": float(np.linalg.norm(uv - grid, axis=1).max()),
+                "rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
+                "position_mm": float(np.linalg.norm(centre_true - centre_found)),
+            }
+        )
     return out
