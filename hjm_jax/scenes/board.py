@@ -96,10 +96,13 @@ def rig(views: int, rng: np.random.Generator, width: int = 640, height: int = 48
     return cams
 
 
-def board_poses(board: Board, frames: int, rng: np.random.Generator) -> list[tuple]:
+def board_poses(
+    board: Board, frames: int, rng: np.random.Generator, around: np.ndarray | None = None
+) -> list[tuple]:
     """World poses (R, t) (board -> world) of a board waved around the origin (its centre
     within 450 mm across, 320 mm up or down, 250 mm nearer or farther: into the images'
-    corners), facing -y (the cameras), tilted up to 40 degrees, turned in its plane up to 30."""
+    corners), facing -y (the cameras), tilted up to 40 degrees, turned in its plane up to 30.
+    `around` moves the origin (e.g. to where a subject stands)."""
     centre = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square
     poses = []
     facing = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # board z -> +y
@@ -107,6 +110,8 @@ def board_poses(board: Board, frames: int, rng: np.random.Generator) -> list[tup
         tilt = rodrigues(np.deg2rad(np.r_[rng.uniform(-40, 40, 2), rng.uniform(-30, 30)]))
         R = facing @ tilt
         offset = rng.uniform([-450, -250, -320], [450, 250, 320])
+        if around is not None:
+            offset = offset + around
         poses.append((R, offset - R @ centre))
     return poses
 
