@@ -85,8 +85,11 @@ def solve_pose(
     shoulder_distance: float | None,
     branches: tuple[str, str],
     where: str = "--pixels",
+    other: dict | None = None,
 ) -> np.ndarray:
-    """(3, 3) pose from the clicks: triangulated where seen twice, else on the ray."""
+    """(3, 3) pose from the clicks: triangulated where seen twice, else on the ray. A joint
+    placed on a ray adds its other meeting with the sphere to `other` (given its parent as
+    placed), for inspection."""
     joints = joint_names(arm)
     pose = np.zeros((3, 3))
     for j, joint in enumerate(joints):
@@ -117,6 +120,8 @@ def solve_pose(
         if s <= 0:
             raise InputError(f"{where}: {names[i]}: {joint} would lie behind the camera")
         pose[j] = origin + s * direction
+        if other is not None:
+            other[joint] = origin + (far if s == near else near) * direction
     return pose
 
 
@@ -134,6 +139,17 @@ def reprojection(pose: np.ndarray, clicks: dict, cameras: list[Camera], arm: str
     return out
 
 
+def recording_files(seq: Path) -> list[Path]:
+    """The camera files, videos and frames of a sequence folder: what `--out` must not be."""
+    from hjm_jax.data.camera_files import GROUP_FILE, VIEW_FILES
+    from hjm_jax.data.sequence import VIDEO_NAMES
+
+    names = {*VIEW_FILES, GROUP_FILE, *VIDEO_NAMES}
+    return [
+        p for p in seq.rglob("*") if p.is_file() and (p.name in names or p.parent.name == "frames")
+    ]
+
+
 def run(args: Any) -> int:
     from hjm_jax.app.cli import output_file
     from hjm_jax.data.sequence import load_cameras
@@ -143,12 +159,21 @@ def run(args: Any) -> int:
     seq = Path(args.seq)
     bones = parse_bones(args.bones)
     names, cameras = load_cameras(seq)
-    out = output_file(args.out or str(seq / "init.json"), "--out", [Path(args.pixels)])
+    inputs = [Path(args.pixels), *recording_files(seq)]
+    out = output_file(args.out or str(seq / "init.json"), "--out", inputs)
     if out.exists() and not args.force:
         raise InputError(f"--out {out}: exists; give --force to replace it")
     clicks = read_clicks(args.pixels, names, cameras, args.arm)
+    other: dict = {}
     pose = solve_pose(
-        clicks, cameras, names, args.arm, bones, args.shoulder_distance, (args.elbow, args.wrist)
+        clicks,
+        cameras,
+        names,
+        args.arm,
+        bones,
+        args.shoulder_distance,
+        (args.elbow, args.wrist),
+        other=other,
     )
     errors = reprojection(pose, clicks, cameras, args.arm)
     joints = joint_names(args.arm)
@@ -157,6 +182,9 @@ def run(args: Any) -> int:
         how = "triangulated" if len(clicks[n]) >= 2 else f"on the ray of {names[min(clicks[n])]}"
         x, y, z = pose[j]
         print(f"{n:<16} [{x:9.1f}, {y:9.1f}, {z:9.1f}] mm  ({how})")
+    for n, p in other.items():
+        branch = {"near": "far", "far": "near"}[args.elbow if n == joints[1] else args.wrist]
+        print(f"  (--{n.split('_')[-1]} {branch}: [{p[0]:9.1f}, {p[1]:9.1f}, {p[2]:9.1f}] mm)")
     lengths = [np.linalg.norm(pose[1] - pose[0]), np.linalg.norm(pose[2] - pose[1])]
     print(f"upper arm {lengths[0]:.0f} mm, forearm {lengths[1]:.0f} mm")
     for name, e in zip(names, errors, strict=True):
