@@ -113,10 +113,10 @@ def test_hjm_batch_cli(tmp_path, scene_sequence, capsys):
     assert any(line.startswith("mean of 2") for line in summary)
     assert any("failed" in line for line in summary)
     assert (out / "hjm-batch-summary.md").exists()
-    # Each track equals `hjm track` on that sequence alone, same seed (within 1 mm mean).
+    # Each track equals `hjm track` on that sequence alone, same seed: the same CSV bytes.
     alone = hjm.track(hjm.load_sequence(root / "a"), particles=20, root="fixed")
-    gap = np.linalg.norm(read_joint_csv(out / "a.csv") - alone.joints, axis=-1).mean()
-    assert gap <= 1.0
+    alone.save(tmp_path / "alone.csv")
+    assert (tmp_path / "alone.csv").read_bytes() == (out / "a.csv").read_bytes()
     # ROOT itself a sequence folder: DIR/<its name>.csv.
     assert (
         main(["batch", str(root / "a"), "--out", str(out), "--particles", "20", "--root", "fixed"])

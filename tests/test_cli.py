@@ -11,7 +11,8 @@ from test_io import make_folder
 
 from hjm_jax import __version__
 from hjm_jax.app.cli import main
-from hjm_jax.data.files import read_joint_csv
+from hjm_jax.data.files import load_camera, read_joint_csv
+from hjm_jax.data.opencv import cv2
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +68,22 @@ def test_track_and_eval(seq_dir, tmp_path, capsys):
     )
     result = json.loads(capsys.readouterr().out)
     assert set(result) == {"right_shoulder", "right_elbow", "right_wrist", "camera", "image"}
-    assert (
-        len(result["right_wrist"]["mean"]) == 3 and result["image"]["right_wrist"]["mean_px"] >= 0
+    assert len(result["right_wrist"]["mean"]) == 3
+    # the 2D error against the projections, computed here with cv2 (zero-skew camera)
+    cam = load_camera(seq_dir / "camera.json")
+    truth = read_joint_csv(seq_dir / "truth.csv")
+    rvec, _ = cv2.Rodrigues(np.asarray(cam.R))
+    px = [
+        cv2.projectPoints(np.ascontiguousarray(p[1:, 2]), rvec, cam.t, cam.K, cam.dist)[0].reshape(
+            -1, 2
+        )
+        for p in (joints, truth)
+    ]
+    assert cam.K[0, 1] == 0
+    np.testing.assert_allclose(
+        result["image"]["right_wrist"]["mean_px"],
+        np.linalg.norm(px[0] - px[1], axis=-1).mean(),
+        rtol=1e-4,
     )
     # eq. (14): mean |error| over frames 1..T-1, independently.
     truth = read_joint_csv(seq_dir / "truth.csv")

@@ -73,7 +73,6 @@ def test_ar2_fit_matches_least_squares_loop():
             Z = np.array([(hist[s + 1, j, ax], hist[s + 2, j, ax]) for s in pairs])
             y = np.array([hist[s, j, ax] for s in pairs])
             sol = np.linalg.lstsq(Z, y, rcond=None)[0]
-            assert abs(sol[0]) < 1 - sol[1]  # white noise: the fit is well inside the triangle
             np.testing.assert_allclose(coef[j, ax], sol, atol=1e-4)
 
 

@@ -20,7 +20,9 @@ class ToyModel:
     Written against the `ChainModel` protocol only, like the arm model."""
 
     parents = (-1, 0)
-    lost_similarity = jnp.float32(-jnp.inf)
+
+    def __init__(self, lost_similarity=-np.inf):
+        self.lost_similarity = jnp.float32(lost_similarity)
 
     def init_dynamics(self, estimates):
         return jnp.zeros((), estimates.dtype)
@@ -55,8 +57,8 @@ class ToyModel:
         return estimate
 
 
-def toy_model() -> ChainModel:
-    return ToyModel()
+def toy_model(lost_similarity=-np.inf) -> ChainModel:
+    return ToyModel(lost_similarity)
 
 
 def kalman(x0, ys):
@@ -129,8 +131,12 @@ def test_filter_matches_kalman(method):
         assert np.mean(z**2) < 1.6, np.mean(z**2)
 
 
-def test_filters_flag_nothing_and_report_sane_diagnostics():
-    model = toy_model()
+@pytest.mark.parametrize("threshold", [-np.inf, -0.3, np.inf])
+def test_lost_flags_follow_the_best_similarity_and_diagnostics_are_sane(threshold):
+    """A joint is flagged lost exactly when its best particle's similarity (here its
+    log-likelihood) is below the threshold: never at -inf, always at +inf, and, at -0.3,
+    in the frames where it is (some of the 30 flags are raised, some not: checked)."""
+    model = toy_model(threshold)
     filt = make_hjm_filter(model, num_particles=500)
     x0, ys = simulate(5)
     state = filt.init(jax.random.PRNGKey(0), jnp.asarray(x0, jnp.float32))
@@ -148,7 +154,12 @@ def test_filters_flag_nothing_and_report_sane_diagnostics():
     ess = np.asarray(info.ess)
     assert ess.shape == (T, K) and np.all((ess >= 1) & (ess <= 500 + 1e-3))
     assert np.all(np.isfinite(np.asarray(info.log_evidence)))
-    assert not np.any(np.asarray(info.lost))
+    lost, best = np.asarray(info.lost), np.asarray(info.similarity)
+    np.testing.assert_array_equal(lost, best < threshold)
+    if np.isfinite(threshold):
+        assert 0 < lost.sum() < lost.size, lost.sum()
+    else:
+        assert lost.all() == (threshold > 0) and lost.any() == (threshold > 0)
 
 
 def test_padded_frames_leave_state_untouched():

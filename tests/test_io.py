@@ -48,7 +48,7 @@ def test_camera_variants_load_the_same(tmp_path):
 )
 def test_bad_camera(tmp_path, change, message):
     data = {**SPEC_CAMERA, **change}
-    text = json.dumps(data).replace("NaN", "NaN")
+    text = json.dumps(data)  # a NaN is written as NaN, which Python's JSON reader accepts
     path = _write(tmp_path / "camera.json", text)
     with pytest.raises(hjm.InputError, match=message) as e:
         hjm.load_camera(path)

@@ -32,11 +32,13 @@ def test_rendered_joint_lands_on_the_projected_pixel(seed):
     rng = np.random.default_rng(seed)
     cam = random_camera(rng, skew=rng.uniform(-4, 4))
     view = ViewRenderer(cam, np.zeros((480, 640, 3), np.uint8))
+    checked = 0
     for _ in range(4):
         point = rng.normal([0, 0, 1300], [250, 150, 200])
         want = _cv2_with_skew(cam, point[None])[0]
         if not (40 < want[0] < 600 and 40 < want[1] < 440):
-            continue
+            continue  # too near the border for a whole ball
+        checked += 1
         canvas = np.zeros_like(view.background)
         (c,), (z,) = view.ideal(point[None])
         r = 15.0 * view.f / z  # a 15 mm ball at the joint
@@ -48,6 +50,7 @@ def test_rendered_joint_lands_on_the_projected_pixel(seed):
         # A ball's image under distortion is not exactly centred on its centre's projection;
         # for a ball a few pixels wide the offset is well under half a pixel.
         np.testing.assert_allclose(got, want, atol=0.5)
+    assert checked >= 3, checked  # measured: all 4 points inside for seeds 0-2
 
 
 def test_motion_file_round_trip(tmp_path):
@@ -73,7 +76,8 @@ def test_built_in_motions_are_human(name):
         u, f = e - s, w - e
         cos = np.sum(u * f, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(f, axis=-1)
         flexion = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-        assert flexion.min() >= -1e-6 and flexion.max() <= 150.0 + 1e-6
+        # within the human range, and the elbow does bend (measured ranges 28-127 degrees)
+        assert flexion.max() <= 150.0 + 1e-6 and flexion.max() - flexion.min() > 25.0
         speed = np.linalg.norm(np.diff(w, axis=0), axis=-1) * 60 / 1000  # m/s
         assert speed.max() < 3.6, speed.max()
         if name == "walk":
