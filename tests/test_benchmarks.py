@@ -19,7 +19,7 @@ def test_benchmark_smoke(tmp_path):
         "--plot",
         str(tmp_path / "s.png"),
     ]
-    run = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    run = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=600)
     assert "Table 2" in run.stdout and "naive / HJM" in run.stdout
     data = json.loads(out.read_text())
     assert data["table2"][0]["hjm_ms"] and data["table3"][0]["hjm"]["right_wrist"]["mean_3d"] >= 0

@@ -201,6 +201,9 @@ def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
         ["batch", str(seq_dir), "--out", str(tmp_path / "b"), "--num-processes", "2"],
         ["synth", "no-such-motion", "--out", str(tmp_path / "s")],
         ["eval", str(seq_dir / "truth.csv"), str(broken / "camera.json")],
+        ["track", str(seq_dir), "--out", out, "--config", str(broken / "camera.json")],
+        ["calibrate", str(seq_dir / "frames"), "--board", "checkerboard:5x5:20", "--out", out],
+        ["init", str(seq_dir), "--pixels", str(tmp_path / "missing.json")],
     ]
     code = (
         "import sys\n"
@@ -209,7 +212,7 @@ def test_bad_input_is_refused_before_jax_is_imported(seq_dir, tmp_path):
         "    assert main(argv) == 2, argv\n"
         "    assert 'jax' not in sys.modules, argv\n"
     )
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stderr.count("\n") == len(cases)
 
