@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from test_io import make_folder
 
+import hjm_jax as hjm
 from hjm_jax import __version__
 from hjm_jax.app.cli import main
 from hjm_jax.data.files import load_camera, read_joint_csv
@@ -255,3 +256,45 @@ def test_output_folders_are_created_with_their_parents(tmp_path, capsys):
     out = tmp_path / "new" / "deeper" / "seq"
     assert main(["synth", "gesture", "--out", str(out), "--frames", "3"]) == 0
     assert (out / "init.json").is_file() and (out / "truth.csv").is_file()
+
+
+@pytest.mark.parametrize("kind", ["frames", "video"])
+def test_a_failure_mid_run_writes_nothing(tmp_path, capsys, monkeypatch, scene_sequence, kind):
+    """Frames that stop reading at frame 30 of 40, after the sequence was loaded and
+    validated (a file replaced or a disk failing under a running track): exit 2, one line
+    naming the file, and no --out, --info or --overlay file, nor a temporary one, left."""
+    import hjm_jax.data.sequence as sequence
+
+    frames, cam, truth = scene_sequence
+    seq = make_folder(tmp_path / "seq", frames[:40], cam, truth[:40], kind=kind)
+    if kind == "frames":
+        read, calls = sequence._read_image, {}
+
+        def failing(path):
+            calls[path.name] = calls.get(path.name, 0) + 1
+            # the folder's validation reads each image once; the track reads it again
+            return None if path.name.startswith("30.") and calls[path.name] > 1 else read(path)
+
+        monkeypatch.setattr(sequence, "_read_image", failing)
+        where = "30."
+    else:
+        raw = sequence.VideoFrames.iter_raw
+
+        def stops(self):
+            for t, frame in enumerate(raw(self)):
+                if t == 30:
+                    raise hjm.InputError(f"{self.path}: cannot decode frame 30")
+                yield frame
+
+        monkeypatch.setattr(sequence.VideoFrames, "iter_raw", stops)
+        where = "video.mp4"
+    outs = tmp_path / "outs"
+    outs.mkdir()
+    argv = ["track", str(seq), "--out", str(outs / "t.csv"), "--particles", "20"]
+    argv += ["--info", str(outs / "i.json"), "--overlay", str(outs / "o.mp4")]
+    before = sorted(p.name for p in seq.rglob("*"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and where in err and "Traceback" not in err, err
+    assert list(outs.iterdir()) == []
+    assert sorted(p.name for p in seq.rglob("*")) == before
