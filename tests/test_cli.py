@@ -298,3 +298,24 @@ def test_a_failure_mid_run_writes_nothing(tmp_path, capsys, monkeypatch, scene_s
     assert err.count("\n") == 1 and where in err and "Traceback" not in err, err
     assert list(outs.iterdir()) == []
     assert sorted(p.name for p in seq.rglob("*")) == before
+
+
+def test_two_processes_write_the_same_csv(tmp_path, scene_sequence):
+    """Determinism across processes, not just within one: `hjm track` twice in fresh
+    interpreters (three views, shoulder tracked, every default setting), byte-identical."""
+    frames, cam, truth = scene_sequence
+    seq = make_folder(tmp_path / "seq", frames[:20], cam, truth[:20], kind="cam", views=3)
+    cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
+    procs = [
+        subprocess.Popen(
+            [*cmd, "track", str(seq), "--out", str(tmp_path / f"{i}.csv"), "--particles", "50"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    assert (tmp_path / "0.csv").read_bytes() == (tmp_path / "1.csv").read_bytes()
+    assert read_joint_csv(tmp_path / "0.csv").shape == (20, 3, 3)
