@@ -1,0 +1,67 @@
+"""What must not change a track: how frames are chunked, and whether the sequence is tracked
+alone or in a batch; for the naive filter, a tracked shoulder, several views of mixed
+sizes, and frames decoded from a video file through the reused chunk buffers."""
+
+import numpy as np
+import pytest
+from helpers import rendered_sequence, rendered_views
+from test_io import make_folder
+
+import hjm_jax as hjm
+from hjm_jax.data.opencv import cv2
+
+
+def _half(frames, cam):
+    """The view at half resolution (another frame size in the same sequence)."""
+    small = np.stack(
+        [cv2.resize(f, (f.shape[1] // 2, f.shape[0] // 2), cv2.INTER_AREA) for f in frames]
+    )
+    K = np.asarray(cam.K, float).copy()
+    K[:2] *= 0.5
+    return small, cam._replace(K=K, width=cam.width // 2, height=cam.height // 2)
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory):
+    frames, cam, truth = rendered_sequence(30, seed=3)
+    video = make_folder(tmp_path_factory.mktemp("eq") / "v", frames, cam, truth, kind="video")
+    views, cams, vtruth = rendered_views(30, 2, 3)
+    views[1], cams[1] = _half(views[1], cams[1])
+    return {
+        "naive, shoulder fixed": (
+            hjm.Sequence.from_arrays(frames, cam, truth[0], truth),
+            dict(method="naive", root="fixed", particles=12),
+        ),
+        "hjm, shoulder tracked, video file": (
+            hjm.load_sequence(video),
+            dict(method="hjm", root="tracked", particles=40),
+        ),
+        "hjm, three views of two sizes": (
+            hjm.Sequence.from_arrays(views, cams, vtruth[0], vtruth),
+            dict(method="hjm", root="tracked", particles=30),
+        ),
+    }
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["naive, shoulder fixed", "hjm, shoulder tracked, video file", "hjm, three views of two sizes"],
+)
+def test_chunking_and_batching_change_nothing(cases, name):
+    seq, opts = cases[name]
+    whole = hjm.track(seq, chunk_size=16, seed=5, **opts)
+    assert np.abs(np.diff(whole.joints[:, 2], axis=0)).max() > 0  # it tracked something
+    chunked = hjm.track(seq, chunk_size=7, seed=5, **opts)
+    np.testing.assert_array_equal(chunked.joints, whole.joints)
+    np.testing.assert_array_equal(chunked.info["ess"], whole.info["ess"])
+    # in a batch beside a shorter copy of itself, cut into other chunks
+    if seq.path is not None:
+        shorter = seq
+    else:
+        frames = [v.frames[:17] for v in seq.views]
+        shorter = hjm.Sequence.from_arrays(frames, seq.cameras, seq.init, seq.truth[:17])
+    batch = hjm.track_batch([shorter, seq], chunk_size=16, seed=5, batch_size=2, **opts)
+    np.testing.assert_array_equal(batch[1].joints, whole.joints)
+    np.testing.assert_array_equal(
+        batch[0].joints, hjm.track(shorter, chunk_size=16, seed=5, **opts).joints
+    )
