@@ -193,3 +193,76 @@ def test_nan_likelihoods_never_reach_the_estimates():
     state, info = jax.jit(filt.step)(jax.random.PRNGKey(1), state, jnp.zeros((K, 3), jnp.float32))
     assert np.all(np.isfinite(np.asarray(state.estimates)))
     np.testing.assert_allclose(np.asarray(info.ess), 32.0, rtol=1e-4)  # equal weights
+
+
+class ChainToy(ToyModel):
+    """A chain whose child depends on its parent: the parent follows the toy's dynamics and
+    the child keeps an offset from it that does, `x_c = x_p + d`, `d_t = A d_{t-1} + N(0, Q)`;
+    each joint is observed with noise R. The naive filter samples this joint model, so it must
+    match the joint-state Kalman filter; the HJM filter samples the child given the parent's
+    estimate, so it must match the cascade: a Kalman filter on the parent, then one on the
+    offset observed as `y_c - parent estimate`."""
+
+    def predict(self, j, x, parent_prev, parent_now, dynamics):
+        return A * x if parent_now is None else parent_now + A * (x - parent_prev)
+
+
+def simulate_chain(seed):
+    rng = np.random.default_rng(seed)
+    xp, d = np.zeros(3), np.zeros(3)
+    ys = []
+    for _ in range(T):
+        xp = A * xp + rng.normal(0, np.sqrt(Q), 3)
+        d = A * d + rng.normal(0, np.sqrt(Q), 3)
+        x = np.stack([xp, xp + d])
+        ys.append(x + rng.normal(0, np.sqrt(R), x.shape))
+    return np.zeros((K, 3)), np.array(ys)
+
+
+def joint_kalman(ys):
+    """Exact posterior means (T, K, 3) and variances (T, K) of both joints, per coordinate:
+    state (x_p, d), transition A I, observation [[1, 0], [1, 1]]."""
+    F, H = A * np.eye(2), np.array([[1.0, 0.0], [1.0, 1.0]])
+    means, variances = [], []
+    m, P = np.zeros((3, 2)), np.zeros((2, 2))
+    for y in ys:
+        m, P = m @ F.T, F @ P @ F.T + Q * np.eye(2)
+        S = H @ P @ H.T + R * np.eye(2)
+        gain = P @ H.T @ np.linalg.inv(S)
+        m = m + (y.T - m @ H.T) @ gain.T
+        P = (np.eye(2) - gain @ H) @ P
+        means.append((m @ H.T).T)
+        variances.append(np.diag(H @ P @ H.T))
+    return np.array(means), np.array(variances)
+
+
+def cascade_kalman(ys):
+    """The HJM filter's answer: the parent's Kalman filter, then the offset's, observed as
+    the child's observation less the parent's estimate."""
+    mp, vp = kalman(np.zeros(3), ys[:, 0])
+    md, vd = kalman(np.zeros(3), ys[:, 1] - mp)
+    return np.stack([mp, mp + md], 1), np.stack([vp, vd], 1)
+
+
+@pytest.mark.parametrize("method", ["hjm", "naive"])
+def test_a_child_that_depends_on_its_parent(method):
+    """The hierarchy against exact answers on a dependent chain (z statistics over runs, as
+    above); and the two answers do differ here, so matching one is not matching both."""
+    n, runs = 4000, 16
+    make = make_hjm_filter if method == "hjm" else make_naive_filter
+    filt = make(ChainToy(), num_particles=n)
+    z_mean, z_var, gaps = [], [], []
+    for seed in range(3):
+        x0, ys = simulate_chain(seed)
+        exact = joint_kalman(ys) if method == "naive" else cascade_kalman(ys)
+        other = cascade_kalman(ys) if method == "naive" else joint_kalman(ys)
+        _, mean, var = run_with_moments(filt, x0, ys, method, runs)
+        for value, want, z in ((mean, exact[0], z_mean), (var, exact[1][..., None], z_var)):
+            se = value.std(0, ddof=1) / np.sqrt(runs)
+            z.append(((value.mean(0) - want) / se).ravel())
+        se = mean.std(0, ddof=1) / np.sqrt(runs)
+        gaps.append(((other[0] - exact[0]) / se)[:, 1].ravel())  # the child's mean
+    for z in (np.concatenate(z_mean), np.concatenate(z_var)):
+        assert np.abs(z).max() < 6.0, np.abs(z).max()
+        assert np.mean(z**2) < 1.6, np.mean(z**2)
+    assert np.abs(np.concatenate(gaps)).max() > 10.0  # the other answer is far outside

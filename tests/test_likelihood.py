@@ -2,9 +2,11 @@
 penalty added without touching the filters, traced settings that share one program, and the
 layers the core may import."""
 
+import functools
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -40,23 +42,30 @@ def frames_and_pose():
 def _model(settings, frames, cams, pose, root="tracked"):
     ch = chain(root)
     pose = jnp.asarray(pose, jnp.float32)
-    scene = make_scene(settings, ch, frames[0][None], cams, pose, jnp.ones(1), settings.traced())
+    # compiled: dispatched op by op, building the scene and scoring took a minute and a half
+    build = jax.jit(make_scene, static_argnums=(0, 1))
+    scene = build(settings, ch, frames[0][None], cams, pose, jnp.ones(1), settings.traced())
     return ArmModel(scene, settings, ch)
 
 
-def _one_term(model, term, pose, obs, frame0, pose0):
-    """One term's score at one pose, through a table holding that term alone (reference)."""
-    by_name = {t.name: t for t in model.settings.terms}
-    ref = by_name[term.reference] if term.reference else term
-    table = likelihood.Table((term,), (ref,), (0,))
-    cams, geometry = model.scene.cameras, model.scene.geometry
-    st = model.settings
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _term_score(st, table, obs, cams, pose, frame0, pose0, geometry):
     refs = likelihood.reference_histograms(st, table, frame0, cams, pose0, geometry)
     templates = likelihood.reference_templates(st, table, frame0, cams, pose0, geometry)
     scores = likelihood.term_scores(
         st, table, (0,), obs, cams, refs, jnp.ones(1), pose, None, geometry, None, templates
     )
-    return float(scores[0])
+    return scores[0]
+
+
+def _one_term(model, term, pose, obs, frame0, pose0):
+    """One term's score at one pose, through a table holding that term alone (reference;
+    compiled once per term, as op-by-op dispatch of the template's samples took minutes)."""
+    by_name = {t.name: t for t in model.settings.terms}
+    ref = by_name[term.reference] if term.reference else term
+    table = likelihood.Table((term,), (ref,), (0,))
+    cams, geometry = model.scene.cameras, model.scene.geometry
+    return float(_term_score(model.settings, table, obs, cams, pose, frame0, pose0, geometry))
 
 
 @pytest.mark.parametrize("root", ["tracked", "fixed"])
@@ -78,7 +87,7 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         d = poses[:, j] - poses[:, j - 1]
         poses[:, j] = poses[:, j - 1] + d * (bones[j - 1] / np.linalg.norm(d, axis=-1))[:, None]
     tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
-    chain_scored = model.score_chain(tracked, model.init_dynamics(tracked[0]), obs)
+    chain_scored = jax.jit(model.score_chain)(tracked, model.init_dynamics(tracked[0]), obs)
     active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
     assert [t.name for t in model.table.terms] == [t.name for t in active]
     for p in range(3):
@@ -96,7 +105,7 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         j = model.chain.index(ELBOW)
         current = pose[np.asarray(model.chain.tracked)]
         dyn = model.init_dynamics(current)
-        got = model.score(j, pose[ELBOW][None], current, dyn, obs)
+        got = jax.jit(model.score, static_argnums=0)(j, pose[ELBOW][None], current, dyn, obs)
         mine = [t for t in active if ELBOW in t.factors]
         want = -20.0 * sum(t.weight * (1 - scores[t.name]) for t in mine)
         assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
