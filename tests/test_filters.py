@@ -247,8 +247,10 @@ def cascade_kalman(ys):
 @pytest.mark.parametrize("method", ["hjm", "naive"])
 def test_a_child_that_depends_on_its_parent(method):
     """The hierarchy against exact answers on a dependent chain (z statistics over runs, as
-    above); and the two answers do differ here, so matching one is not matching both."""
-    n, runs = 4000, 16
+    above); and the two answers do differ here, so matching one is not matching both. The
+    naive filter's six-dimensional particles carry a finite-N bias in the variance (about
+    0.5 % low at 4000, z up to 6.8): it runs with 16000."""
+    n, runs = (4000 if method == "hjm" else 16000), 16
     make = make_hjm_filter if method == "hjm" else make_naive_filter
     filt = make(ChainToy(), num_particles=n)
     z_mean, z_var, gaps = [], [], []
