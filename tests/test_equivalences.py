@@ -65,3 +65,13 @@ def test_chunking_and_batching_change_nothing(cases, name):
     np.testing.assert_array_equal(
         batch[0].joints, hjm.track(shorter, chunk_size=16, seed=5, **opts).joints
     )
+
+
+def test_the_naive_filters_blocked_likelihood_equals_the_unblocked(cases):
+    """N^K = 144 whole-arm particles scored in blocks of 50 (`lax.map`, a remainder block
+    included) or all at once: the same track, bit for bit."""
+    seq, opts = cases["naive, shoulder fixed"]
+    assert opts["particles"] ** 2 > 50
+    whole = hjm.track(seq, chunk_size=16, seed=5, **opts)
+    blocked = hjm.track(seq, chunk_size=16, seed=5, settings=hjm.Settings(block_size=50), **opts)
+    np.testing.assert_array_equal(blocked.joints, whole.joints)
