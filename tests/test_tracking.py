@@ -1,10 +1,10 @@
-"""End to end on a rendered sequence: accuracy, determinism, chunking, no recompilation."""
+"""End to end on rendered sequences: accuracy, determinism, chunking, no recompilation."""
 
 import json
 
 import numpy as np
 import pytest
-from helpers import count_compiles
+from helpers import count_compiles, rendered_sequence
 
 import hjm_jax as hjm
 
@@ -15,31 +15,51 @@ def seq(scene_sequence):
     return hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
 
 
-def _wrist_error(track, truth):
-    return hjm.evaluate(track, truth)["right_wrist"]["mean_3d"]
+def _error(track, truth, joint="right_wrist"):
+    return hjm.evaluate(track, truth)[joint]["mean_3d"]
 
 
-@pytest.mark.parametrize(
-    "method,root,particles",
-    [("hjm", "fixed", 100), ("naive", "fixed", 30), ("hjm", "tracked", 100)],
-)
-def test_filters_beat_the_do_nothing_track(seq, method, root, particles):
-    truth = seq.truth
-    still = np.broadcast_to(truth[0], truth.shape)
-    baseline = _wrist_error(still, truth)
-    assert baseline > 100.0  # the motion is large enough to mean something
-    track = hjm.track(seq, particles=particles, method=method, root=root)
-    assert track.joints.shape == truth.shape
-    np.testing.assert_array_equal(track.joints[0], seq.init)
-    err = _wrist_error(track, truth)
-    assert err <= 0.5 * baseline, (err, baseline)
-    if root == "fixed":
-        np.testing.assert_allclose(
-            track.joints[:, 0], np.broadcast_to(seq.init[0], truth[:, 0].shape)
-        )
-    # Bone lengths are kept (estimates are put back on the sphere).
-    bones = np.linalg.norm(np.diff(track.joints, axis=1), axis=-1)
-    np.testing.assert_allclose(bones, np.broadcast_to(bones[0], bones.shape), rtol=1e-4)
+@pytest.fixture(scope="module")
+def second(scene_sequence):
+    """Another motion (swing seed 1), for bounds over more than one motion."""
+    frames, cam, truth = rendered_sequence(48, seed=1)
+    return hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
+
+
+# Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2,
+# fixed in advance: (elbow mean, elbow worst, wrist mean, wrist worst). Measured over motions
+# 0-1 and filter seeds 0-5 (2026-12-15): HJM fixed 15.5 / 18.0 / 25.6 / 37.0, naive fixed
+# (N=30) 13.9 / 16.4 / 28.2 / 37.4, HJM tracked 18.0 / 26.0 / 30.2 / 39.0; the do-nothing
+# track 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the measured figures.
+BOUNDS = {
+    ("hjm", "fixed", 100): (23.0, 27.0, 38.0, 55.0),
+    ("naive", "fixed", 30): (21.0, 25.0, 42.0, 56.0),
+    ("hjm", "tracked", 100): (27.0, 39.0, 45.0, 58.0),
+}
+
+
+@pytest.mark.parametrize("method,root,particles", list(BOUNDS))
+def test_accuracy_over_motions_and_seeds(seq, second, method, root, particles):
+    errors = []
+    for s in (seq, second):
+        still = np.broadcast_to(s.truth[0], s.truth.shape)
+        assert _error(still, s.truth, "right_elbow") > 100.0  # the motions mean something
+        for seed in range(3):
+            track = hjm.track(s, particles=particles, method=method, root=root, seed=seed)
+            assert track.joints.shape == s.truth.shape
+            np.testing.assert_array_equal(track.joints[0], s.init)
+            if root == "fixed":
+                np.testing.assert_allclose(
+                    track.joints[:, 0], np.broadcast_to(s.init[0], s.truth[:, 0].shape)
+                )
+            # Bone lengths are kept (estimates are put back on the sphere).
+            bones = np.linalg.norm(np.diff(track.joints, axis=1), axis=-1)
+            np.testing.assert_allclose(bones, np.broadcast_to(bones[0], bones.shape), rtol=1e-4)
+            errors.append([_error(track, s.truth, j) for j in ("right_elbow", "right_wrist")])
+    errors = np.asarray(errors)
+    elbow_mean, elbow_worst, wrist_mean, wrist_worst = BOUNDS[(method, root, particles)]
+    assert errors[:, 0].mean() <= elbow_mean and errors[:, 0].max() <= elbow_worst, errors
+    assert errors[:, 1].mean() <= wrist_mean and errors[:, 1].max() <= wrist_worst, errors
 
 
 def test_same_seed_same_csv_and_chunking_never_changes_it(seq, tmp_path):
