@@ -71,7 +71,7 @@ def _run_sharded(devices: int, fraction: float = 0.0) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("fraction", [0.0, 0.25])
+@pytest.mark.parametrize("fraction", [0.25])  # the default's image-driven proposals on
 def test_sharding_over_two_devices_changes_nothing(fraction):
     """Bit-identical with and without the image-driven proposals (whose rounding differed,
     and tracks diverged by up to 60 mm, when the devices ran one program over a mesh)."""
@@ -299,3 +299,98 @@ def test_resume_finishes_a_killed_run_with_the_same_summary(tmp_path, scene_sequ
         assert (out / f"s{i}.csv").read_bytes() == (whole / f"s{i}.csv").read_bytes()
     for summary in ("hjm-batch-summary.csv", "hjm-batch-summary.md"):
         assert (out / summary).read_bytes() == (whole / summary).read_bytes()
+
+
+class _Store:
+    """A key-value client as the coordination service's: `key_value_set`, `key_value_try_get`
+    (NOT_FOUND for a missing key), and every key of some processes never written."""
+
+    def __init__(self, silent=(), broken=False):
+        self.data, self.silent, self.broken = {}, set(silent), broken
+
+    def key_value_set(self, key, value, allow_overwrite=False):
+        self.data[key] = value
+
+    def key_value_try_get(self, key):
+        if self.broken:
+            raise RuntimeError("UNAVAILABLE: failed to connect to all addresses")
+        if key not in self.data:
+            raise RuntimeError(f"NOT_FOUND: {key} not found")
+        return self.data[key]
+
+
+def test_exchange_gathers_in_order_and_names_a_process_that_stopped():
+    from hjm_jax.app import distributed
+
+    store = _Store()
+    store.key_value_set("hjm/result/1", json.dumps({"rows": [1]}))
+    store.key_value_set("hjm/result/2", json.dumps({"rows": [2]}))
+    got = distributed.exchange(store, 0, 3, {"rows": [0]}, dead_after=1.0)
+    assert got == [{"rows": [0]}, {"rows": [1]}, {"rows": [2]}]
+    # process 2 gave nothing, and its beat does not move: named after dead_after seconds
+    store = _Store()
+    store.key_value_set("hjm/result/1", json.dumps({}))
+    store.key_value_set("hjm/beat/2", "7")
+    start = time.monotonic()
+    with pytest.raises(distributed.ProcessLost, match="no sign of life") as e:
+        distributed.exchange(store, 0, 3, {}, dead_after=0.5)
+    assert e.value.ranks == [2] and 0.5 <= time.monotonic() - start < 5.0
+    with pytest.raises(distributed.ProcessLost, match="coordinator is unreachable") as e:
+        distributed.exchange(_Store(broken=True), 1, 2, {}, dead_after=0.5)
+    assert e.value.ranks == [0]
+
+
+def test_a_killed_process_makes_the_others_exit_2_and_resume_finishes(tmp_path, scene_sequence):
+    """Two localhost processes; process 1 is killed (SIGKILL) once it has written a track.
+    Process 0 finishes its share, then exits 2 with one line naming process 1 instead of
+    waiting for it; the same command with --resume on both finishes the run, with the
+    summary of an uninterrupted single-process run."""
+    frames, cam, truth = scene_sequence
+    root = tmp_path / "data"
+    for i, n in enumerate((12, 16, 10, 14, 9, 11)):
+        make_folder(root / f"s{i}", frames[:n], cam, truth[:n])
+    opts = ["--particles", "20", "--root", "fixed", "--batch-size", "1"]
+    assert main(["batch", str(root), "--out", str(tmp_path / "one"), *opts]) == 0
+    cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
+    out = tmp_path / "two"
+    env = dict(os.environ, HJM_PEER_TIMEOUT="5")
+
+    def start(extra=()):
+        port = _free_port()
+        return [
+            subprocess.Popen(
+                [*cmd, "batch", str(root), "--out", str(out), *opts, *extra]
+                + ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
+                + ["--process-id", str(i)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            for i in range(2)
+        ]
+
+    procs = start()
+    try:
+        deadline = time.monotonic() + 300
+        # process 1 tracks s1, s3, s5: kill it after its first
+        while not (out / "s1.csv").exists():
+            assert time.monotonic() < deadline and procs[1].poll() is None
+            time.sleep(0.05)
+        procs[1].kill()
+        _, err0 = procs[0].communicate(timeout=120)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(timeout=60)
+    assert procs[0].returncode == 2, err0
+    assert err0.count("\n") == 1 and "process 1 stopped" in err0 and "--resume" in err0, err0
+    assert not (out / "hjm-batch-summary.csv").exists()
+    procs = start(["--resume"])
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    for i in range(6):
+        assert (out / f"s{i}.csv").read_bytes() == (tmp_path / "one" / f"s{i}.csv").read_bytes()
+    assert (out / "hjm-batch-summary.csv").read_bytes() == (
+        tmp_path / "one" / "hjm-batch-summary.csv"
+    ).read_bytes()

@@ -207,7 +207,7 @@ def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_po
     velocity = velocity._replace(mean=velocity.mean.at[1].set(jnp.array([5.0, 0.0, -3.0])))
     dyn = dyn._replace(velocity=velocity)
     shoulder = current[SHOULDER] + jnp.array([12.0, -4.0, 6.0])
-    got = model.score(0, shoulder[None], current, dyn, obs)
+    got = jax.jit(model.score, static_argnums=0)(0, shoulder[None], current, dyn, obs)
     elbow = current[ELBOW] + (shoulder - current[SHOULDER]) + velocity.mean[1]
     bone = jnp.linalg.norm(current[ELBOW] - current[SHOULDER])
     elbow = shoulder + (elbow - shoulder) * bone / jnp.linalg.norm(elbow - shoulder)
@@ -230,8 +230,8 @@ def test_appearance_drift_blends_references_only_where_they_still_match(frames_a
         model = _model(settings, frames, cams, truth[0])
         state = model.init_dynamics(pose)
         lost_flags = jnp.array([lost, False, False])
-        new = model.update_dynamics(state, pose, lost_flags, obs).references
-        now = likelihood.reference_histograms(
+        new = jax.jit(model.update_dynamics)(state, pose, lost_flags, obs).references
+        now = jax.jit(likelihood.reference_histograms, static_argnums=(0, 1))(
             settings, model.table, obs, cams, pose, model.scene.geometry
         )
         want = 0.75 * state.references + 0.25 * now if moves else state.references

@@ -89,7 +89,18 @@ def run_batch(
                 file=sys.stderr,
             )
             return 130
-        every = distributed.gather(group, {"rows": rows, "failed": failed})
+        try:
+            every = distributed.gather(group, {"rows": rows, "failed": failed})
+        except distributed.ProcessLost as e:
+            names = ", ".join(map(str, e.ranks))
+            print(
+                f"hjm batch: process {names} stopped ({e}); this process's {len(rows)} tracks "
+                f"are written; run the same command with --resume to finish",
+                file=sys.stderr,
+            )
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)  # not jax.distributed.shutdown(): its barrier would wait for the lost
     finally:
         distributed.stop(group)
     order = {name: i for i, name in enumerate(names)}

@@ -2,22 +2,40 @@
 
 Each process takes a fixed share of the sequence list (every `count`-th, from its index),
 tracks it on its own devices and writes its own tracks; the processes then exchange their
-per-sequence results through JAX's collectives and process 0 writes the one summary. The
-coordination is JAX's own (`jax.distributed.initialize`): no scheduler of our own, nothing
-shared between hosts but the coordinator's address.
+per-sequence results through the coordination service's key-value store and process 0
+writes the one summary. The coordination is JAX's own (`jax.distributed.initialize`): no
+scheduler of our own, nothing shared between hosts but the coordinator's address. A process
+that stops is named by the others, which exit 2 instead of waiting for it; the tracks
+written stay, and the same command with `--resume` finishes the run.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import sys
+import threading
+import time
 from typing import Any, NamedTuple
 
-import numpy as np
-
 from hjm_jax.errors import InputError
+
+# Each process says it is alive by bumping a counter in the coordination service's key-value
+# store every BEAT_SECONDS; a process whose counter has not moved for DEAD_AFTER seconds while
+# the others wait for its results has stopped (killed, out of memory, its host lost). JAX's own
+# failure detection (its heartbeat timeout) is set well beyond ours: it aborts the survivors
+# with a native crash report, where ours names the process in one line and exits 2.
+# `HJM_PEER_TIMEOUT` (seconds) changes DEAD_AFTER, e.g. for hosts that pause for long.
+BEAT_SECONDS = 2.0
+DEAD_AFTER = 30.0
+JAX_HEARTBEAT_TIMEOUT = 3600
+
+
+class ProcessLost(Exception):
+    """Processes of the run stopped before giving their results."""
+
+    def __init__(self, ranks: list[int], why: str):
+        super().__init__(why)
+        self.ranks = ranks
 
 
 class ProcessGroup(NamedTuple):
@@ -82,12 +100,13 @@ def start(group: ProcessGroup) -> None:
 
     try:
         if group.coordinator is None:
-            jax.distributed.initialize()
+            jax.distributed.initialize(heartbeat_timeout_seconds=JAX_HEARTBEAT_TIMEOUT)
         else:
             jax.distributed.initialize(
                 coordinator_address=group.coordinator,
                 num_processes=group.count,
                 process_id=group.index,
+                heartbeat_timeout_seconds=JAX_HEARTBEAT_TIMEOUT,
             )
     except (RuntimeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
@@ -96,6 +115,32 @@ def start(group: ProcessGroup) -> None:
         raise InputError(
             f"--coordinator {group.coordinator}: could not join the processes ({first})"
         ) from e
+    _Beat(_client(), jax.process_index()).start()
+
+
+def _client():
+    from jax._src.distributed import global_state  # the coordination service's client
+
+    return global_state.client
+
+
+class _Beat(threading.Thread):
+    """Bumps this process's counter in the key-value store every BEAT_SECONDS, until the
+    process ends (a daemon) or the store is gone."""
+
+    def __init__(self, client, rank: int):
+        super().__init__(daemon=True, name="hjm-beat")
+        self.client, self.key = client, f"hjm/beat/{rank}"
+
+    def run(self) -> None:
+        count = 0
+        while True:
+            try:
+                self.client.key_value_set(self.key, str(count), allow_overwrite=True)
+            except Exception:  # noqa: BLE001 - the coordinator is gone; the waiter reports it
+                return
+            count += 1
+            time.sleep(BEAT_SECONDS)
 
 
 def rank(group: ProcessGroup) -> int:
@@ -115,34 +160,55 @@ def stop(group: ProcessGroup) -> None:
 
 
 def gather(group: ProcessGroup, value: Any) -> list[Any]:
-    """Every process's `value` (JSON-able), in process order; on every process."""
+    """Every process's `value` (JSON-able), in process order; on every process.
+
+    Through the coordination service's key-value store, not a collective: a process that
+    has stopped is noticed (its beat no longer moves) and raises `ProcessLost` naming it,
+    where a collective would wait for it forever.
+    """
     if group.single:
         return [value]
-    from jax.experimental import multihost_utils
+    import jax
 
-    with _native_stdout_silenced():
-        return _gather(multihost_utils, value)
-
-
-def _gather(multihost_utils, value):
-    data = np.frombuffer(json.dumps(value).encode(), np.uint8)
-    sizes = np.asarray(multihost_utils.process_allgather(np.array([data.size], np.int32)))
-    padded = np.zeros(int(sizes.max()), np.uint8)
-    padded[: data.size] = data
-    every = np.asarray(multihost_utils.process_allgather(padded))
-    return [json.loads(bytes(every[p, : int(n)])) for p, n in enumerate(sizes.reshape(-1))]
+    dead_after = float(os.environ.get("HJM_PEER_TIMEOUT", DEAD_AFTER))
+    return exchange(_client(), jax.process_index(), jax.process_count(), value, dead_after)
 
 
-@contextlib.contextmanager
-def _native_stdout_silenced():
-    """Keep native libraries' chatter off stdout (Gloo announces its peers when the first
-    collective connects); Python's own prints are flushed first and unaffected after."""
-    sys.stdout.flush()
-    saved = os.dup(1)
+def exchange(client, rank: int, count: int, value: Any, dead_after: float = DEAD_AFTER):
+    """`gather` over a key-value client (`key_value_set`, `key_value_try_get`)."""
+
+    def get(key):
+        try:
+            return client.key_value_try_get(key)
+        except Exception as e:  # noqa: BLE001 - NOT_FOUND, or the store is gone
+            if "NOT_FOUND" in str(e) or "not found" in str(e).lower():
+                return None
+            raise
+
     try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        client.key_value_set(f"hjm/result/{rank}", json.dumps(value))
+        results: dict[int, Any] = {}
+        seen = {p: (None, time.monotonic()) for p in range(count)}
+        while len(results) < count:
+            now = time.monotonic()
+            for p in range(count):
+                if p in results:
+                    continue
+                text = get(f"hjm/result/{p}")
+                if text is not None:
+                    results[p] = json.loads(text)
+                    continue
+                beat = get(f"hjm/beat/{p}")
+                if beat != seen[p][0]:
+                    seen[p] = (beat, now)
+            gone = [p for p in range(count) if p not in results and now - seen[p][1] > dead_after]
+            if gone:
+                raise ProcessLost(gone, f"no sign of life for {dead_after:.0f} s")
+            if len(results) < count:
+                time.sleep(0.2)
+    except ProcessLost:
+        raise
+    except Exception as e:  # noqa: BLE001 - the coordination service itself is unreachable
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ProcessLost([0], f"the coordinator is unreachable ({first})") from e
+    return [results[p] for p in range(count)]
