@@ -219,13 +219,14 @@ def test_proposal_densities_integrate_to_one_over_the_sphere():
     img = rng.integers(0, 255, (480, 640, 3)).astype(np.uint8)
     frame = appearance.pack_rgb(jnp.asarray(img))
     reference = jnp.asarray(rng.dirichlet(np.ones(512)), jnp.float32)
-    win = seeding.window(S, one, frame, reference, centre, radius)
+    win = jax.jit(seeding.window, static_argnums=0)(S, one, frame, reference, centre, radius)
     u = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 400_000), jnp.float32)
     area = 4 * np.pi * 250.0**2
-    g = np.exp(np.asarray(seeding.log_density(one, win, centre, u), np.float64))
+    g = np.exp(np.asarray(jax.jit(seeding.log_density)(one, win, centre, u), np.float64))
     assert area * g.mean() == pytest.approx(1.0, abs=0.1)
     means = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 16), jnp.float32)
-    p = np.exp(np.asarray(seeding.log_dynamics_density(u, means, centre, radius, 40.0)))
+    dynamics_density = jax.jit(seeding.log_dynamics_density)
+    p = np.exp(np.asarray(dynamics_density(u, means, centre, radius, 40.0)))
     assert area * p.mean() == pytest.approx(1.0, abs=0.05)
     # Drawn points lie on the sphere and inside the window's cells of positive probability.
     x = seeding.draw(jax.random.PRNGKey(0), one, win, centre, radius, 500)
