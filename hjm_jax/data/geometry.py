@@ -16,15 +16,23 @@ def normalised(camera: Camera, uv: np.ndarray, iterations: int = 50) -> np.ndarr
     K, dist = np.asarray(camera.K, np.float64), np.asarray(camera.dist, np.float64)
     yd = (uv[..., 1] - K[1, 2]) / K[1, 1]
     xd = (uv[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    return np.stack(undistort_normalised(xd, yd, dist, iterations), axis=-1)
+
+
+def undistort_normalised(
+    xd: np.ndarray, yd: np.ndarray, dist: np.ndarray, iterations: int = 40
+) -> tuple[np.ndarray, np.ndarray]:
+    """Invert OpenCV's distortion on normalised coordinates by fixed-point iteration, as
+    cv2.undistortPoints does (written out because its signature differs across versions)."""
     k1, k2, p1, p2, k3 = dist
-    x, y = xd.copy(), yd.copy()
+    x, y = np.array(xd, np.float64), np.array(yd, np.float64)
     for _ in range(iterations):
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         x, y = (xd - dx) / radial, (yd - dy) / radial
-    return np.stack([x, y], axis=-1)
+    return x, y
 
 
 def centre(camera: Camera) -> np.ndarray:

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hjm_jax.data.calibration import Camera
+from hjm_jax.data.geometry import undistort_normalised
 from hjm_jax.data.opencv import cv2
 
 # Body points a motion may give; the arm's three joints are always there.
@@ -133,22 +134,6 @@ class Occluder(NamedTuple):
     b: np.ndarray  # (3,)
     radius: float  # mm
     colour: np.ndarray  # (3,) RGB
-
-
-def undistort_normalised(
-    xd: np.ndarray, yd: np.ndarray, dist: np.ndarray, iterations: int = 40
-) -> tuple[np.ndarray, np.ndarray]:
-    """Invert OpenCV's distortion on normalised coordinates by fixed-point iteration, as
-    cv2.undistortPoints does (written out because its signature differs across versions)."""
-    k1, k2, p1, p2, k3 = dist
-    x, y = xd.copy(), yd.copy()
-    for _ in range(iterations):
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        x, y = (xd - dx) / radial, (yd - dy) / radial
-    return x, y
 
 
 class ViewRenderer:
