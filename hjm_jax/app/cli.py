@@ -243,7 +243,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bones",
         metavar="UPPER_MM,FORE_MM",
-        help="bone lengths for joints seen in one view (default: 300,260, an adult's)",
+        help="bone lengths for joints seen in one view (default: from --height)",
+    )
+    p.add_argument(
+        "--height",
+        type=_positive,
+        default=1700.0,
+        metavar="MM",
+        help="the subject's body height, for bone lengths by Winter's ratios (upper arm "
+        "0.186, forearm 0.146 of it) when --bones is not given",
     )
     p.add_argument(
         "--shoulder-distance",

@@ -25,9 +25,12 @@ DEFAULT_HEIGHT = 1700.0
 BONE_RATIOS = (0.186, 0.146)
 
 
-def parse_bones(text: str | None) -> tuple[float, float]:
+def parse_bones(text: str | None, height: float = DEFAULT_HEIGHT) -> tuple[float, float]:
+    """`--bones UPPER,FORE`, or the bones of a body `height` mm tall (Winter's ratios)."""
     if text is None:
-        return tuple(DEFAULT_HEIGHT * r for r in BONE_RATIOS)
+        if not 1000.0 <= height <= 2500.0:
+            raise InputError(f"--height: must be 1000-2500 mm, got {height:g}")
+        return tuple(height * r for r in BONE_RATIOS)
     try:
         bones = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -157,7 +160,7 @@ def run(args: Any) -> int:
     if not args.pixels:
         raise InputError("--pixels: a CLICKS.json of the joints' pixel positions is required")
     seq = Path(args.seq)
-    bones = parse_bones(args.bones)
+    bones = parse_bones(args.bones, args.height)
     names, cameras = load_cameras(seq)
     inputs = [Path(args.pixels), *recording_files(seq)]
     out = output_file(args.out or str(seq / "init.json"), "--out", inputs)
