@@ -59,3 +59,10 @@ def test_chain_of_each_root_and_names():
     assert full.shape == (4, 3, 3)
     np.testing.assert_array_equal(full[:, 0], np.broadcast_to(init[0], (4, 3)))
     np.testing.assert_array_equal(full[:, 1:], moved)
+
+
+def test_a_point_at_the_centre_goes_down_the_fallback_axis():
+    """The documented fallback: centre + radius * (0, 0, -1), exactly (mutation check)."""
+    c = jnp.array([1.0, 2.0, 3.0])
+    out = sphere_project(c, c, jnp.float32(100.0))
+    np.testing.assert_allclose(np.asarray(out), [1.0, 2.0, -97.0], atol=1e-5)

@@ -61,3 +61,16 @@ _JITTED = {name: jax.jit(lambda k, w, fn=fn: fn(k, w, 16)) for name, fn in RESAM
 
 def _resample(name, key, w):
     return _JITTED[name](key, w)
+
+
+@pytest.mark.parametrize("name", sorted(RESAMPLERS))
+def test_a_total_short_of_one_is_scaled_not_cut(name):
+    """Positions are scaled by the last cumulative weight (the guard against float32 sums
+    short of 1): weights summing to 0.5 resample exactly as the same weights normalised,
+    where unscaled positions would pile every draw above 0.5 onto the last particle."""
+    rng = np.random.default_rng(3)
+    w = rng.gamma(0.7, size=20)
+    w = jnp.asarray(w / w.sum(), jnp.float32)
+    key = jax.random.PRNGKey(7)
+    fn = RESAMPLERS[name]
+    np.testing.assert_array_equal(np.asarray(fn(key, w * 0.5, 64)), np.asarray(fn(key, w, 64)))
