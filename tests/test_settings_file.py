@@ -122,3 +122,23 @@ def test_config_and_dry_run_through_the_cli(tmp_path, capsys, scene_sequence):
     assert err.count("\n") == 1 and "'layerz'" in err and not out.exists()
     assert main(["batch", str(seq), "--out", str(tmp_path / "b"), "--config", str(bad)]) == 2
     assert not (tmp_path / "b").exists()
+
+
+def test_a_config_reaches_the_filter_in_track_and_batch(tmp_path, capsys, scene_sequence):
+    """The same file through `hjm track`, `hjm batch` and Python gives the same track, and
+    not the default one."""
+    frames, cam, truth = scene_sequence
+    seq = make_folder(tmp_path / "seq", frames[:12], cam, truth[:12])
+    config = _write(tmp_path, "image_fraction = 0.0\nestimator = \"mean\"\n")
+    opts = ["--particles", "30", "--root", "fixed", "--config", str(config)]
+    assert main(["track", str(seq), "--out", str(tmp_path / "t.csv"), *opts]) == 0
+    assert main(["batch", str(seq), "--out", str(tmp_path / "b"), *opts]) == 0
+    capsys.readouterr()
+    loaded = hjm.load_sequence(seq)
+    ours = hjm.track(loaded, particles=30, root="fixed", settings=hjm.load_settings(config))
+    ours.save(tmp_path / "api.csv")
+    default = hjm.track(loaded, particles=30, root="fixed")
+    default.save(tmp_path / "default.csv")
+    api = (tmp_path / "api.csv").read_bytes()
+    assert (tmp_path / "t.csv").read_bytes() == api == (tmp_path / "b" / "seq.csv").read_bytes()
+    assert api != (tmp_path / "default.csv").read_bytes()
