@@ -6,9 +6,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjm_jax.filters.base import ChainModel, Scored, scan_frames, weighted_mean
+from hjm_jax.filters.base import (
+    ChainModel,
+    Scored,
+    reweight,
+    scan_frames,
+    trusted_weights,
+    update_spread,
+    weighted_mean,
+)
 from hjm_jax.filters.hjm import make_hjm_filter
 from hjm_jax.filters.naive import make_naive_filter
+from hjm_jax.settings import Recovery
 
 A, Q, R = 0.9, 4.0, 9.0  # x_t = A x_{t-1} + N(0, Q); y_t = x_t + N(0, R), per coordinate
 T, K = 15, 2
@@ -268,3 +277,49 @@ def test_a_child_that_depends_on_its_parent(method):
         assert np.abs(z).max() < 6.0, np.abs(z).max()
         assert np.mean(z**2) < 1.6, np.mean(z**2)
     assert np.abs(np.concatenate(gaps)).max() > 10.0  # the other answer is far outside
+
+
+def test_recovery_schedule_against_a_loop():
+    """`update_spread` against the schedule as `Recovery` states it, frame by frame: after
+    `after` lost frames in a row the spread grows by `growth` a frame up to `max_spread`;
+    while lost before that it holds; once found it shrinks by `decay` a frame back to 1."""
+    rec = Recovery(after=3, growth=1.5, max_spread=4.0, decay=0.7)
+    rng = np.random.default_rng(0)
+    lost_seq = rng.random((60, 2)) < 0.45
+    lost_seq[10:20, 0] = True  # a long loss: the spread reaches its cap
+    spread, run = jnp.ones(2, jnp.float32), jnp.zeros(2, jnp.int32)
+    want_spread, want_run = np.ones(2), np.zeros(2, int)
+    reached = 0.0
+    for lost in lost_seq:
+        spread, run = jax.jit(update_spread, static_argnums=3)(spread, run, jnp.asarray(lost), rec)
+        for j in range(2):
+            want_run[j] = want_run[j] + 1 if lost[j] else 0
+            if want_run[j] >= rec.after:
+                want_spread[j] = min(want_spread[j] * rec.growth, rec.max_spread)
+            elif not lost[j]:
+                want_spread[j] = max(want_spread[j] * rec.decay, 1.0)
+        np.testing.assert_array_equal(np.asarray(run), want_run)
+        np.testing.assert_allclose(np.asarray(spread), want_spread, rtol=1e-6)
+        reached = max(reached, float(np.asarray(spread).max()))
+    assert reached == pytest.approx(rec.max_spread)  # the cap was reached and held
+
+
+def test_reweight_evidence_and_bad_likelihoods():
+    """Log evidence log sum_i exp(base_i + ll_i) against float64; a NaN or -inf particle gets
+    no weight (it is put at the lowest bound, not the highest); a lost joint's weights are
+    its base weights normalised."""
+    base = jnp.log(jnp.asarray([0.1, 0.2, 0.3, 0.4], jnp.float32))
+    ll = jnp.asarray([-3.0, -1.0, -2.0, -5.0], jnp.float32)
+    logw, log_ev, ess = reweight(base, ll)
+    want = np.log(np.sum(np.exp(np.asarray(base, np.float64) + np.asarray(ll, np.float64))))
+    assert float(log_ev) == pytest.approx(want, abs=1e-5)
+    w = np.exp(np.asarray(logw, np.float64))
+    assert w.sum() == pytest.approx(1.0, abs=1e-6)
+    assert float(ess) == pytest.approx(1.0 / np.sum(w**2), rel=1e-5)
+    bad = jnp.asarray([0.0, jnp.nan, -jnp.inf, -1.0], jnp.float32)
+    w = np.exp(np.asarray(reweight(base, bad)[0], np.float64))
+    assert w[1] < 1e-30 and w[2] < 1e-30 and w[0] > 0.4
+    unnormalised = base + 3.0
+    kept = trusted_weights(jnp.bool_(True), unnormalised, logw)
+    np.testing.assert_allclose(np.asarray(kept), np.asarray(base), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(trusted_weights(jnp.bool_(False), base, logw)), logw)

@@ -129,7 +129,7 @@ def test_a_config_reaches_the_filter_in_track_and_batch(tmp_path, capsys, scene_
     not the default one."""
     frames, cam, truth = scene_sequence
     seq = make_folder(tmp_path / "seq", frames[:12], cam, truth[:12])
-    config = _write(tmp_path, "image_fraction = 0.0\nestimator = \"mean\"\n")
+    config = _write(tmp_path, 'image_fraction = 0.0\nestimator = "mean"\n')
     opts = ["--particles", "30", "--root", "fixed", "--config", str(config)]
     assert main(["track", str(seq), "--out", str(tmp_path / "t.csv"), *opts]) == 0
     assert main(["batch", str(seq), "--out", str(tmp_path / "b"), *opts]) == 0
