@@ -9,6 +9,7 @@ import pytest
 from hjm_jax.filters.base import (
     ChainModel,
     Scored,
+    resample_particles,
     reweight,
     scan_frames,
     trusted_weights,
@@ -323,3 +324,10 @@ def test_reweight_evidence_and_bad_likelihoods():
     kept = trusted_weights(jnp.bool_(True), unnormalised, logw)
     np.testing.assert_allclose(np.asarray(kept), np.asarray(base), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(trusted_weights(jnp.bool_(False), base, logw)), logw)
+    # resampled particles come back with normalised uniform weights, others with their own
+    x = jnp.arange(4.0)[:, None]
+    for threshold, want in ((float("inf"), np.full(4, np.log(0.25))), (0.0, np.asarray(logw))):
+        _, carried = resample_particles(
+            jax.random.PRNGKey(0), x, logw, resampler="systematic", threshold=threshold
+        )
+        np.testing.assert_allclose(np.asarray(carried), want, atol=1e-6)
