@@ -217,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-frames",
         type=_whole("--max-frames", 4),
+        metavar="N",
         default=40,
         help="board views used per camera for its intrinsics (spread over the input)",
     )
@@ -229,8 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--format",
         choices=("json", "opencv", "anipose"),
         default="json",
-        help="also write OpenCV FileStorage camera.yaml files, or aniposelib's "
-        "calibration.toml (camera.json is always written)",
+        help="also write OpenCV FileStorage files (DIR/opencv/cam0.yaml, ...) or aniposelib's "
+        "DIR/anipose/calibration.toml; camera.json is always written",
     )
 
     p = command("init", "write init.json from the joints' pixel positions in frame 0")
