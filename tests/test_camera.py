@@ -114,3 +114,20 @@ def test_jit_vmap_and_no_recompile():
     with count_compiles() as n:
         fn(cams[1], moved)[0].block_until_ready()
     assert n[0] == 0
+
+
+def test_points_beyond_the_distortion_models_range_are_evaluated_at_its_edge():
+    """Far off axis (normalised radius over 3, where the polynomial means nothing) a point is
+    flagged not visible and lands where the point at radius 3 in the same direction does."""
+    cam = camera_from_dict({**SPEC_CAMERA, "dist": [-0.2, 0.05, 0.001, -0.001, 0.01]})
+    R, t = np.asarray(cam.R), np.asarray(cam.t)
+    centre = -R.T @ t
+    uv = []
+    for radius in (3.0, 5.0, 40.0):  # normalised radius of the point, along one direction
+        direction_cam = np.array([0.6 * radius, -0.8 * radius, 1.0])
+        point = centre + R.T @ (direction_cam * 2000.0)
+        px, visible = project_points(cam, point[None])
+        uv.append(px[0])
+        assert bool(visible[0]) == (radius <= 3.0)
+    np.testing.assert_allclose(uv[1], uv[0], atol=1e-6)
+    np.testing.assert_allclose(uv[2], uv[0], atol=1e-6)
