@@ -230,3 +230,17 @@ def test_batched_region_histograms_match_region_by_region(kind, interpolation):
         v = int(views[r])
         want = appearance.region_histogram(frames[v], sizes[v], xs[r], ys[r], ws[r], **opts)
         np.testing.assert_allclose(out[r], np.asarray(want), atol=1e-6)
+
+
+def test_an_empty_region_has_an_empty_histogram_not_nan():
+    """Every sample outside the image (weights 0): the histogram is all zeros, hard and soft,
+    and its similarity to anything is 0 (mutation check: the normaliser's guard)."""
+    colours = jnp.full((12, 3), 100.0, jnp.float32)
+    weights = jnp.zeros(12, jnp.float32)
+    for hist in (
+        appearance.hard_histogram(colours, weights, 8),
+        appearance.soft_histogram(colours, weights, 8, 0.5),
+    ):
+        np.testing.assert_array_equal(np.asarray(hist), 0.0)
+        full = appearance.hard_histogram(colours, jnp.ones(12, jnp.float32), 8)
+        assert float(appearance.bhattacharyya(hist, full)) == 0.0
