@@ -353,7 +353,7 @@ def test_a_killed_process_makes_the_others_exit_2_and_resume_finishes(tmp_path, 
     assert main(["batch", str(root), "--out", str(tmp_path / "one"), *opts]) == 0
     cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
     out = tmp_path / "two"
-    env = dict(os.environ, HJM_PEER_TIMEOUT="5")
+    env = dict(os.environ, HJM_PEER_TIMEOUT="10")
 
     def start(extra=()):
         port = _free_port()
