@@ -185,7 +185,18 @@ def run(module: str, scratch: Path) -> tuple[int, list[tuple[int, str]]]:
         start = time.monotonic()
         try:
             result = subprocess.run(
-                [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                [
+                    sys.executable,
+                    "-m",
+                    "pytest",
+                    "-x",
+                    "-q",
+                    "-n",
+                    "0",
+                    "-p",
+                    "no:cacheprovider",
+                    *tests,
+                ],
                 cwd=scratch,
                 env={"PYTHONPATH": str(scratch), "PATH": "/usr/bin:/bin", "HOME": str(scratch)},
                 capture_output=True,
