@@ -52,6 +52,8 @@ TARGETS = {
             "tests/test_filters.py::test_filter_matches_kalman",
             "tests/test_filters.py::test_lost_flags_follow_the_best_similarity_and_diagnostics_are_sane",
             "tests/test_filters.py::test_nan_likelihoods_never_reach_the_estimates",
+            "tests/test_filters.py::test_recovery_schedule_against_a_loop",
+            "tests/test_filters.py::test_reweight_evidence_and_bad_likelihoods",
         ],
         {
             "update_spread",
