@@ -11,23 +11,17 @@ Any field of `Settings` by name, at the file's top level:
 
 Unknown keys and values of the wrong type are refused by name (`InputError`), before any
 value reaches the filter; values in the wrong range are refused by `Settings.validate`.
-Standard library only (tomllib, or its backport tomli before Python 3.11).
+No JAX: the command line reads it before JAX is imported.
 """
 
 from __future__ import annotations
 
 import os
-import sys
-from pathlib import Path
 from typing import Any
 
+from hjm_jax.data.files import read_toml
 from hjm_jax.errors import InputError
 from hjm_jax.settings import TERMS, Recovery, Settings, Term
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
 
 PRESETS = {"default": Settings, "paper": Settings.paper}
 _TERM_FIELDS = Term._fields
@@ -35,17 +29,7 @@ _TERM_FIELDS = Term._fields
 
 def load_settings(path: str | os.PathLike) -> Settings:
     """Read a settings TOML file; InputError naming the file and the key for bad content."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
-    return settings_from_dict(data, str(path))
+    return settings_from_dict(read_toml(path), str(path))
 
 
 def settings_from_dict(data: dict, where: str = "settings") -> Settings:

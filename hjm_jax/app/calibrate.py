@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, project_points
+from hjm_jax.data.calibration import Camera, project_points, rodrigues
 from hjm_jax.data.camera_files import write_camera, write_group
 from hjm_jax.data.files import atomic_output, check_output_folder
 from hjm_jax.data.opencv import cv2
@@ -235,17 +235,6 @@ def _place(corners, aligned, shared, boards, intr, size, board):
     return best
 
 
-def _rotations(rvecs: np.ndarray) -> np.ndarray:
-    """(M, 3, 3) rotations of Rodrigues vectors (M, 3)."""
-    theta = np.linalg.norm(rvecs, axis=1, keepdims=True)
-    k = rvecs / np.maximum(theta, 1e-12)
-    kx = np.zeros((len(rvecs), 3, 3))
-    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    kx = kx - kx.transpose(0, 2, 1)
-    s, c = np.sin(theta)[:, :, None], np.cos(theta)[:, :, None]
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
-
-
 def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int, k3=False):
     """Refine intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, and k3 when `k3`), camera poses
     and board poses (the first frame's board stays the world) by sparse robust least
@@ -276,9 +265,15 @@ def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int, 
         it = x[:ni].reshape(views, 9)
         cp = x[ni : ni + nc].reshape(views, 6)
         bp = x[ni + nc :].reshape(len(frames), 6)
-        return it, (_rotations(cp[:, :3]), cp[:, 3:]), (_rotations(bp[:, :3]), bp[:, 3:])
+        return it, (rodrigues(cp[:, :3]), cp[:, 3:]), (rodrigues(bp[:, :3]), bp[:, 3:])
 
     targets = np.concatenate([aligned[i][f] for i, f in obs])
+
+    def camera(i, it, cr, ct):
+        """Camera i of the parameters: K (zero skew) from fx, fy, cx, cy; its distortion."""
+        fx, fy, cx, cy = it[i, :4]
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return Camera(K, it[i, 4:].copy(), cr[i], ct[i], *sizes[i])
 
     def residuals(x):
         it, (cr, ct), (br, bt) = unpack(x)
@@ -288,10 +283,7 @@ def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int, 
             R = np.stack([np.eye(3) if f == first else br[fidx[f]] for f in mine])
             t = np.stack([np.zeros(3) if f == first else bt[fidx[f]] for f in mine])
             world = np.einsum("mab,nb->mna", R, pts) + t[:, None]
-            fx, fy, cx, cy = it[i, :4]
-            K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-            camera = Camera(K, it[i, 4:], cr[i], ct[i], *sizes[i])
-            uv, _ = project_points(camera, world)
+            uv, _ = project_points(camera(i, it, cr, ct), world)
             out.append(uv.reshape(-1, 2))
         return (np.concatenate(out) - targets).ravel()
 
@@ -330,9 +322,7 @@ def bundle_adjust(cams, boards, aligned, intr, board: Board, sizes, first: int, 
     cameras, rms = [], []
     order = np.array([i for i, _ in obs for _ in range(n)])
     for i in range(views):
-        fx, fy, cx, cy = it[i, :4]
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        cameras.append(Camera(K, it[i, 4:].copy(), cr[i], ct[i], *sizes[i]))
+        cameras.append(camera(i, it, cr, ct))
         rms.append(float(np.sqrt(np.mean(np.sum(r[order == i] ** 2, axis=1)))))
     return cameras, rms
 

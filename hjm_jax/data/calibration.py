@@ -107,12 +107,20 @@ def _array(value: Any, shapes: tuple[tuple[int, ...], ...], what: str, where: st
 
 
 def rodrigues(rvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a Rodrigues vector (axis times angle), as cv2.Rodrigues."""
-    theta = float(np.linalg.norm(rvec))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = rvec / theta
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    """Rotation matrices (..., 3, 3) of Rodrigues vectors (..., 3) (axis times angle), as
+    cv2.Rodrigues; the identity for a zero vector."""
+    rvec = np.asarray(rvec, np.float64)
+    theta = np.linalg.norm(rvec, axis=-1)[..., None, None]
+    k = rvec / np.maximum(theta[..., 0], 1e-12)
+    zero = np.zeros(k.shape[:-1])
+    kx = np.stack(
+        [
+            np.stack([zero, -k[..., 2], k[..., 1]], -1),
+            np.stack([k[..., 2], zero, -k[..., 0]], -1),
+            np.stack([-k[..., 1], k[..., 0], zero], -1),
+        ],
+        -2,
+    )
     return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
 
 

@@ -15,7 +15,6 @@ Each reader turns its file into camera.json's dict and validates that with
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -23,11 +22,6 @@ import numpy as np
 
 from hjm_jax.data.calibration import Camera, camera_from_dict
 from hjm_jax.errors import InputError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
 
 OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
 VIEW_FILES = ("camera.json",) + tuple(f"camera{s}" for s in OPENCV_SUFFIXES)
@@ -156,14 +150,10 @@ def _five(dist: np.ndarray, path: Path) -> list[float]:
 
 def read_group(path: str | os.PathLike) -> list[tuple[str, dict]]:
     """(name, camera.json dict) per camera of an aniposelib calibration.toml, in file order."""
+    from hjm_jax.data.files import read_toml
+
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    data = read_toml(path)
     cams = []
     for key, table in data.items():
         if key == "metadata" or not isinstance(table, dict):

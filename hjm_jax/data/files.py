@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import re
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +21,11 @@ import numpy as np
 from hjm_jax.data.calibration import Camera
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
 
 AXES = ("x", "y", "z")
 
@@ -39,6 +45,20 @@ def read_json(path: str | os.PathLike) -> Any:
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
     except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
+
+
+def read_toml(path: str | os.PathLike) -> dict:
+    """A TOML file's content; InputError naming the file when it is missing or malformed."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    except OSError as e:
         raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
 
 
