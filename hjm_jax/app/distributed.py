@@ -115,7 +115,8 @@ def start(group: ProcessGroup) -> None:
         raise InputError(
             f"--coordinator {group.coordinator}: could not join the processes ({first})"
         ) from e
-    _Beat(_client(), jax.process_index()).start()
+    _BEATS.append(_Beat(_client(), jax.process_index()))
+    _BEATS[-1].start()
 
 
 def _client():
@@ -125,22 +126,31 @@ def _client():
 
 
 class _Beat(threading.Thread):
-    """Bumps this process's counter in the key-value store every BEAT_SECONDS, until the
-    process ends (a daemon) or the store is gone."""
+    """Bumps this process's counter in the key-value store every BEAT_SECONDS, until
+    `halt()` (before the client shuts down: a beat inside a client that is being shut down
+    aborted the process at exit), the store is gone, or the process ends (a daemon)."""
 
     def __init__(self, client, rank: int):
         super().__init__(daemon=True, name="hjm-beat")
         self.client, self.key = client, f"hjm/beat/{rank}"
+        self.halted = threading.Event()
 
     def run(self) -> None:
         count = 0
-        while True:
+        while not self.halted.is_set():
             try:
                 self.client.key_value_set(self.key, str(count), allow_overwrite=True)
             except Exception:  # noqa: BLE001 - the coordinator is gone; the waiter reports it
                 return
             count += 1
-            time.sleep(BEAT_SECONDS)
+            self.halted.wait(BEAT_SECONDS)
+
+    def halt(self) -> None:
+        self.halted.set()
+        self.join()
+
+
+_BEATS: list[_Beat] = []  # this process's running beat, if it joined a group
 
 
 def rank(group: ProcessGroup) -> int:
@@ -153,9 +163,12 @@ def rank(group: ProcessGroup) -> int:
 
 
 def stop(group: ProcessGroup) -> None:
+    """Leave the group: the beat first, then JAX's client."""
     if not group.single:
         import jax
 
+        while _BEATS:
+            _BEATS.pop().halt()
         jax.distributed.shutdown()
 
 
