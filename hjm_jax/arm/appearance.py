@@ -73,7 +73,7 @@ def unpack_rgb(words: UInt32[Array, "..."]) -> Float[Array, "... 3"]:
     return jnp.stack(channels, -1).astype(jnp.float32)
 
 
-def _inside(size, xs, ys):
+def in_view(size, xs, ys):
     """Which samples lie in a view of `size` (..., 2) = (width, height)."""
     w, h = size[..., 0], size[..., 1]
     return (xs >= 0.0) & (ys >= 0.0) & (xs <= w - 1.0) & (ys <= h - 1.0)
@@ -90,7 +90,7 @@ def sample_words(
     `size` is (width, height) of the view's valid area: a padded frame of a smaller view is
     sampled only within its own image.
     """
-    inside = _inside(size, xs, ys)
+    inside = in_view(size, xs, ys)
     col = jnp.round(jnp.clip(xs, 0.0, size[0] - 1.0)).astype(jnp.int32)
     row = jnp.round(jnp.clip(ys, 0.0, size[1] - 1.0)).astype(jnp.int32)
     # Clipped above, so the gather needs no bounds handling of its own.
@@ -109,7 +109,7 @@ def sample_image(
     if interpolation == "nearest":
         words, inside = sample_words(image, size, xs, ys)
         return unpack_rgb(words), inside
-    inside = _inside(size, xs, ys)
+    inside = in_view(size, xs, ys)
     colours = _sample_packed(
         image.reshape(-1), 0, image.shape[1], size[0], size[1], xs, ys, "bilinear"
     )
@@ -160,7 +160,10 @@ def soft_assignment(
     """
     width = _RANGE / bins
     inner = jnp.arange(1, bins, dtype=values.dtype) * width
-    cdf = jax.scipy.special.ndtr((inner[None, :] - values[:, None]) / (bandwidth * width))
+    z = (inner[None, :] - values[:, None]) / (bandwidth * width)
+    # The normal CDF through erf: four times cheaper here than `ndtr`, whose care for far
+    # tails no share needs.
+    cdf = 0.5 * (1.0 + lax.erf(z * (0.5**0.5)))
     ones = jnp.ones_like(values)[:, None]
     cdf = jnp.concatenate([jnp.zeros_like(ones), cdf, ones], axis=1)
     return cdf[:, 1:] - cdf[:, :-1]
@@ -239,7 +242,7 @@ def region_histograms(
     num_regions, num_samples = xs.shape
     size = sizes[views][:, None, :]  # (R, 1, 2): each region's own view size
     w, h = size[..., 0], size[..., 1]
-    weights = jnp.where(_inside(size, xs, ys), weights, 0.0)
+    weights = jnp.where(in_view(size, xs, ys), weights, 0.0)
     height, width = frames.shape[1], frames.shape[2]
     flat = frames.reshape(-1)
     base = (views * (height * width))[:, None]
@@ -297,7 +300,7 @@ def region_colours(
     colours = _sample_packed(
         frames.reshape(-1), base, width, size[..., 0], size[..., 1], xs, ys, interpolation
     )
-    return colours, _inside(size, xs, ys)
+    return colours, in_view(size, xs, ys)
 
 
 def _scatter_histograms(cells, weights, num_regions, num_cells):
