@@ -25,6 +25,7 @@ INTERPOLATIONS = ("bilinear", "nearest")
 HISTOGRAMS = ("hard", "soft")
 TERM_KINDS = ("similarity", "penalty")
 ESTIMATORS = ("mode", "mean")
+VIEW_WEIGHTINGS = ("none", "visibility", "discrimination")
 # Region samplers and priors (`hjm_jax.arm.likelihood`) and how many arm joints each reads.
 REGION_JOINTS = {
     "patch": 1,
@@ -271,6 +272,27 @@ class Settings(NamedTuple):
     image_term: str = "hand_disc"
     image_grid: int = 16
     image_sharpness: float = 20.0
+    # Views weighted by what they see, per term and frame (constant over a frame's particles,
+    # so no hypothesis gains by hiding from a view): "visibility" scales a view by the share
+    # of the term's region inside it at the predicted pose, times for a limb how much of its
+    # length it sees (end-on: little); "discrimination" also by how much the view's scores
+    # spread over this frame's particles (a view that cannot tell them apart, or sees only an
+    # occluder, counts less). The weights keep each term's total, so one view is unchanged.
+    view_weighting: str = "visibility"
+    # Gradient refinement (optax): after a joint's estimate, `refine_steps` normalised
+    # gradient steps of the soft-histogram log-likelihood of its factor (bilinear sampling),
+    # the first `refine_rate` mm long, each `refine_decay` of the last, kept on the
+    # bone-length sphere; the best point met is kept. `refine_shift` moves the joint's
+    # particles with its estimate.
+    refine_steps: int = 0
+    refine_rate: float = 4.0
+    refine_decay: float = 0.7
+    refine_shift: bool = False
+    # Gradient-informed MCMC (resample-move): after weighting, each joint's particles are
+    # resampled and moved by `mcmc_steps` Langevin (MALA) steps of std `mcmc_step` mm on its
+    # sphere, accepted against the soft likelihood times the dynamics prior.
+    mcmc_steps: int = 0
+    mcmc_step: float = 3.0
     # Resampling.
     resampler: str = "systematic"
     resample_threshold: float = 1.0  # resample when ESS < threshold * N (1.0: every frame)
@@ -292,8 +314,8 @@ class Settings(NamedTuple):
     @staticmethod
     def paper(**changes: Any) -> Settings:
         """The seed paper's filter: its limb-histogram likelihood (ArmHeight-wide
-        rectangles, no other term), the dynamics' proposal alone, one layer, and the
-        weighted-mean estimate, eq. (10)."""
+        rectangles, no other term), the dynamics' proposal alone, one layer, the views
+        summed, and the weighted-mean estimate, eq. (10)."""
         seed = dict(
             terms=SEED_TERMS,
             measure_width=False,
@@ -302,6 +324,7 @@ class Settings(NamedTuple):
             estimator="mean",
             image_fraction=0.0,
             drift=0.0,
+            view_weighting="none",
         )
         return Settings(**{**seed, **changes})
 
@@ -312,6 +335,13 @@ class Settings(NamedTuple):
         _one_of("interpolation", self.interpolation, INTERPOLATIONS)
         _one_of("histogram", self.histogram, HISTOGRAMS)
         _one_of("estimator", self.estimator, ESTIMATORS)
+        _one_of("view_weighting", self.view_weighting, VIEW_WEIGHTINGS)
+        if self.refine_steps < 0 or self.mcmc_steps < 0:
+            raise InputError("settings.refine_steps and mcmc_steps: must be at least 0")
+        if not self.refine_rate > 0 or not 0 < self.refine_decay <= 1 or not self.mcmc_step > 0:
+            raise InputError(
+                "settings.refine_rate and mcmc_step must be positive, refine_decay in (0, 1]"
+            )
         for name in (
             "limb_fill",
             "disc_scale",

@@ -24,3 +24,16 @@ def sphere_project(
     # Double `where`: the gradient of rsqrt must not see the degenerate norm either.
     inv_norm = jnp.where(safe, lax.rsqrt(jnp.where(safe, norm2, 1.0)), 1.0)
     return centre + d * (radius * inv_norm)
+
+
+def tangent(
+    point: Float[Array, " 3"], centre: Float[Array, " 3"], vector: Float[Array, " 3"]
+) -> Float[Array, " 3"]:
+    """`vector`'s part in the tangent plane at `point` of the sphere around `centre`."""
+    d = point - centre
+    norm2 = jnp.sum(d * d)
+    safe = norm2 > 1e-12
+    n = jnp.where(safe, d, jnp.asarray(_FALLBACK, d.dtype))
+    inv_norm = jnp.where(safe, lax.rsqrt(jnp.where(safe, norm2, 1.0)), 1.0)
+    n = n * inv_norm
+    return vector - jnp.dot(vector, n) * n

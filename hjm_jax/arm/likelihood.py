@@ -559,16 +559,49 @@ def term_scores(
     region's joints are not visible), or a prior's penalty, for one arm pose. A term
     against the background compares its region in `frames` with the same region in
     `background`."""
+    terms = tuple(table.terms[i] for i in which)
+    per_view = view_scores(
+        settings,
+        table,
+        which,
+        frames,
+        cameras,
+        references,
+        pose,
+        kind,
+        geometry,
+        background,
+        template_references,
+    )
+    return reduce_views(terms, per_view, view_weights)
+
+
+def view_scores(
+    settings: Settings,
+    table: Table,
+    which: tuple[int, ...],
+    frames: UInt32[Array, "views height width"],
+    cameras: Camera,
+    references: Float[Array, "views references cells"],
+    pose: Float[Array, "3 3"],
+    kind: str | None = None,
+    geometry: Geometry | None = None,
+    background: UInt32[Array, "views height width"] | None = None,
+    template_references: Float[Array, "views references samples 4"] | None = None,
+) -> Float[Array, "terms views"]:
+    """Per term of `which` and view: its similarity there (0 where the region's joints are not
+    visible); a prior's penalty, which no view sees, in every column."""
     histogram = [i for i in which if table.terms[i].region in HISTOGRAM_REGIONS]
     image = [i for i in histogram if table.reference_of[i] >= 0]
     against = [i for i in histogram if table.reference_of[i] < 0]
     templates = [i for i in which if table.terms[i].region in TEMPLATES]
     edges = [i for i in which if table.terms[i].region in EDGES]
+    num_views = cameras.R.shape[0]
     out = {}
     if edges:
         terms = tuple(table.terms[i] for i in edges)
         sim = edge_scores(settings, frames, cameras, terms, pose, geometry)
-        out.update(zip(edges, jnp.sum(sim * view_weights, axis=-1), strict=True))
+        out.update(zip(edges, sim, strict=True))
     if templates:
         terms = tuple(table.terms[i] for i in templates)
         colours, inside = _template_colours(settings, frames, cameras, terms, pose, geometry)
@@ -577,46 +610,135 @@ def term_scores(
         )
         _, _, kernel = appearance.square_points(jnp.zeros(2), side=1.0, n=settings.template_samples)
         sim = template_similarity(settings, colours, inside, refs, kernel)
-        out.update(zip(templates, jnp.sum(sim * view_weights, axis=-1), strict=True))
+        out.update(zip(templates, sim, strict=True))
     if image:
         terms = tuple(table.terms[i] for i in image)
         hist, seen = _histograms(settings, frames, cameras, terms, pose, 1, geometry, kind)
         refs = jnp.swapaxes(references[:, np.asarray([table.reference_of[i] for i in image])], 0, 1)
         sim = jnp.where(seen, appearance.bhattacharyya(hist, refs), 0.0)
-        out.update(zip(image, jnp.sum(sim * view_weights, axis=-1), strict=True))
+        out.update(zip(image, sim, strict=True))
     if against:
         terms = tuple(table.terms[i] for i in against)
         hist, bg, seen = _histograms(
             settings, frames, cameras, terms, pose, 1, geometry, kind, background
         )
         sim = jnp.where(seen, appearance.bhattacharyya(hist, bg), 0.0)
-        out.update(zip(against, jnp.sum(sim * view_weights, axis=-1), strict=True))
+        out.update(zip(against, sim, strict=True))
     for i in which:
         if i not in out:
-            out[i] = PRIORS[table.terms[i].region](settings, pose)
+            prior = PRIORS[table.terms[i].region](settings, pose)
+            out[i] = jnp.broadcast_to(prior, (num_views,))
     return jnp.stack([out[i] for i in which])
+
+
+def reduce_views(
+    terms: tuple[Term, ...],
+    scores: Float[Array, "... terms views"],
+    view_weights: Float[Array, " views"] | Float[Array, "terms views"],
+) -> Float[Array, "... terms"]:
+    """Per term, the view-weighted sum of its per-view scores (`view_scores`); a prior's
+    penalty once, whatever the views' weights."""
+    weights = jnp.broadcast_to(view_weights, (len(terms), scores.shape[-1]))
+    summed = jnp.sum(scores * weights, axis=-1)
+    prior = np.asarray([t.region in PRIORS for t in terms])
+    return jnp.where(prior, scores[..., 0], summed) if prior.any() else summed
+
+
+# Regions drawn along a limb: a view that sees the limb end-on sees little of them.
+ALONG_LIMB = ("limb", "beyond", "bands", "edges")
+
+
+def view_visibility(
+    settings: Settings,
+    terms: tuple[Term, ...],
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    geometry: Geometry,
+    bones: Float[Array, " 2"],
+) -> Float[Array, "terms views"]:
+    """How well each view sees each term's region at `pose`, in [0, 1]: 0 where one of the
+    region's joints is behind the camera; else the share of the region inside the image,
+    times, for a region along a limb, the limb's projected length over its length seen
+    side-on at its depth (an end-on limb is a blob that any hypothesis matches). A prior
+    is seen everywhere (1)."""
+    uv, visible = project_pose(cameras, pose)
+    z = depths(cameras, pose)
+    sizes = view_sizes(cameras)
+    widths = region_widths(settings, terms, cameras, pose, geometry)
+    rows = []
+    for i, t in enumerate(terms):
+        if t.region in PRIORS:
+            rows.append(jnp.ones(uv.shape[0], jnp.float32))
+            continue
+        joints = np.asarray(t.joints)
+        if t.region in EDGES:
+            inner, outer = jax.vmap(
+                lambda p, w, t=t: edge_points(settings, p[np.asarray(t.joints)], w)
+            )(uv, widths[:, i])
+            pts = jnp.concatenate([inner, outer], axis=1)
+            xs, ys, ws = pts[..., 0], pts[..., 1], jnp.ones(pts.shape[:2], jnp.float32)
+        else:
+            xs, ys, ws = jax.vmap(
+                lambda p, w, t=t: REGIONS[t.region](settings, p[np.asarray(t.joints)], w, 1)
+            )(uv, widths[:, i])
+        inside = appearance.in_view(sizes[:, None, :], xs, ys)
+        share = jnp.sum(jnp.where(inside, ws, 0.0), -1) / jnp.maximum(jnp.sum(ws, -1), 1e-6)
+        if t.region in ALONG_LIMB:
+            a, b = t.joints[0], t.joints[1]
+            seen_px = jnp.linalg.norm(uv[:, b] - uv[:, a], axis=-1)
+            at = jnp.maximum(0.5 * (z[:, a] + z[:, b]), 1.0)
+            side_on = bones[limb_of(t)] * cameras.K[:, 0, 0] / at
+            share = share * jnp.clip(seen_px / jnp.maximum(side_on, 1e-6), 0.0, 1.0)
+        rows.append(jnp.where(jnp.all(visible[:, joints], axis=1), share, 0.0))
+    return jnp.stack(rows)
+
+
+def discrimination(per_view: Float[Array, "particles terms views"]) -> Float[Array, "terms views"]:
+    """How much each view's score of each term tells a frame's particles apart, relative to
+    the best view of the term: the spread (std) of its scores over the particles. A view
+    whose scores are flat (the limb hidden, or seen as a blob) adds the same to every
+    hypothesis' score and only noise to their differences."""
+    spread = jnp.std(per_view, axis=0)
+    return spread / jnp.maximum(jnp.max(spread, axis=-1, keepdims=True), 1e-6)
+
+
+def share_views(
+    view_weights: Float[Array, " views"], seen: Float[Array, "terms views"]
+) -> Float[Array, "terms views"]:
+    """Per term, the sequence's view weights scaled by `seen` and rescaled to their total:
+    the likelihood's temperature stays, the views that see the term carry it. A term no view
+    sees keeps the sequence's weights (its score is the same for every hypothesis). One view
+    keeps its weight exactly."""
+    if view_weights.shape[0] == 1:
+        return jnp.broadcast_to(view_weights, seen.shape)
+    scaled = view_weights[None, :] * seen
+    total = jnp.sum(scaled, axis=-1, keepdims=True)
+    ok = total > 1e-6
+    shared = scaled * (jnp.sum(view_weights) / jnp.where(ok, total, 1.0))
+    return jnp.where(ok, shared, jnp.broadcast_to(view_weights, seen.shape))
 
 
 def fold(
     terms: tuple[Term, ...],
     scores: Float[Array, "... terms"],
-    view_weights: Float[Array, " views"],
+    view_weights: Float[Array, " views"] | Float[Array, "terms views"],
     scale: Float[Array, ""],
 ) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
-    """(log-likelihood, similarity) of per-term scores.
+    """(log-likelihood, similarity) of per-term scores (`reduce_views`).
 
-    log p(z | x) = -scale * (sum_sim w (V_w - s) + sum_pen w s), V_w the views' total
+    log p(z | x) = -scale * (sum_sim w (V_w - s) + sum_pen w s), V_w the term's views' total
     weight; the similarity is the weighted mean over the similarity terms (0 without any).
+    `view_weights` is one weight per view, or per term and view.
     """
+    totals = jnp.sum(jnp.broadcast_to(view_weights, (len(terms), view_weights.shape[-1])), -1)
     # Summed term by term, in table order: a few terms, and a fixed order of rounding.
     total = cost = jnp.zeros(scores.shape[:-1], scores.dtype)
-    norm = 0.0
+    norm = jnp.zeros((), scores.dtype)
     for i, t in enumerate(terms):
         if t.kind == "similarity":
             total = total + t.weight * scores[..., i]
-            norm += t.weight
+            norm = norm + t.weight * totals[i]
         else:
             cost = cost + t.weight * scores[..., i]
-    norm = norm * jnp.sum(view_weights)
     cost = (norm - total) + cost
     return -scale * cost, total / jnp.where(norm > 0, norm, 1.0)

@@ -11,12 +11,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import optax
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import appearance, likelihood, seeding
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
-from hjm_jax.arm.kinematics import sphere_project
+from hjm_jax.arm.kinematics import sphere_project, tangent
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
@@ -298,23 +299,91 @@ class ArmModel:
             s.templates,
         )
 
-    def _fold(self, which, scores) -> Scored:
-        terms = tuple(self.table.terms[i] for i in which)
-        ll, sim = likelihood.fold(
-            terms, scores, self.scene.view_weights, self.scene.likelihood_scale
+    def _view_scores(self, which, pose, obs, state: ArmState, kind=None):
+        """(T, V) per-term, per-view scores of one arm pose."""
+        s = self.scene
+        return likelihood.view_scores(
+            self.settings,
+            self.table,
+            which,
+            obs,
+            s.cameras,
+            state.references,
+            pose,
+            kind,
+            s.geometry,
+            state.background,
+            s.templates,
         )
+
+    def _fold(self, which, scores, view_weights=None) -> Scored:
+        terms = tuple(self.table.terms[i] for i in which)
+        weights = self.scene.view_weights if view_weights is None else view_weights
+        ll, sim = likelihood.fold(terms, scores, weights, self.scene.likelihood_scale)
         return Scored(ll, sim)
 
-    def score(self, j, x, current, dynamics, obs) -> Scored:
+    def _factor(self, j):
+        """Joint j's arm joint, its factor's terms, and the lowest arm joint they reach."""
         arm_joint = self.chain.tracked[j]
         which = self.table.of_factor(arm_joint)
-        reach = max(max(self.table.terms[i].joints) for i in which)
+        return arm_joint, which, max(max(self.table.terms[i].joints) for i in which)
 
-        def one(point):
+    def _sphere(self, arm_joint, current):
+        """(centre, radius) of an arm joint's bone-length sphere at this frame (None for a
+        tracked shoulder)."""
+        if arm_joint == 0:
+            return None
+        parent = ARM_PARENTS[arm_joint]
+        centre = self._arm_pose(current)[parent]
+        return centre, self.scene.bones[arm_joint - 1]
+
+    def view_weights(self, which, pose, per_view=None):
+        """(T, V) weights of the factor's terms in every view at `pose` (`view_weighting`),
+        from the sequence's view weights; with `per_view` (P, T, V) particle scores, also by
+        how much each view tells the particles apart."""
+        s, scene = self.settings, self.scene
+        if s.view_weighting == "none":
+            return jnp.broadcast_to(scene.view_weights, (len(which), scene.view_weights.shape[0]))
+        terms = tuple(self.table.terms[i] for i in which)
+        seen = likelihood.view_visibility(
+            s, terms, scene.cameras, pose, scene.geometry, scene.bones
+        )
+        if s.view_weighting == "discrimination" and per_view is not None:
+            seen = seen * likelihood.discrimination(per_view)
+        return likelihood.share_views(scene.view_weights, seen)
+
+    def score(self, j, x, current, dynamics, obs) -> Scored:
+        arm_joint, which, reach = self._factor(j)
+        if self.settings.view_weighting == "none":
+
+            def one(point):
+                pose = self._pose_for(arm_joint, point, current, dynamics, reach)
+                return self._scores(which, pose, obs, dynamics)
+
+            return self._fold(which, jax.vmap(one)(x))
+
+        def per_view(point):
             pose = self._pose_for(arm_joint, point, current, dynamics, reach)
-            return self._scores(which, pose, obs, dynamics)
+            return self._view_scores(which, pose, obs, dynamics)
 
-        return self._fold(which, jax.vmap(one)(x))
+        scores = jax.vmap(per_view)(x)
+        centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, dynamics, reach)
+        weights = self.view_weights(which, centre, scores)
+        terms = tuple(self.table.terms[i] for i in which)
+        return self._fold(which, likelihood.reduce_views(terms, scores, weights), weights)
+
+    def soft_log_likelihood(self, j, current, dynamics, obs, weights):
+        """Joint j's factor as a differentiable function of its position: soft histograms,
+        bilinear sampling, the views weighted by `weights` (T, V)."""
+        arm_joint, which, reach = self._factor(j)
+        terms = tuple(self.table.terms[i] for i in which)
+
+        def ll(point):
+            pose = self._pose_for(arm_joint, point, current, dynamics, reach)
+            per = self._view_scores(which, pose, obs, dynamics, kind="soft")
+            return self._fold(which, likelihood.reduce_views(terms, per, weights), weights)[0]
+
+        return ll
 
     def score_chain(self, x, dynamics, obs) -> Scored:
         which = tuple(range(len(self.table.terms)))
@@ -342,5 +411,107 @@ class ArmModel:
         return sphere_project(point, centre, self.scene.bones[arm_joint - 1])
 
     def refine(self, j, estimate, current, dynamics, obs):
-        del j, current, dynamics, obs  # no refinement step yet: the estimate stands
-        return estimate
+        """Gradient refinement (`refine_steps` > 0): normalised gradient ascent (optax) on
+        the joint's soft-histogram log-likelihood from its estimate, back on the bone-length
+        sphere after every step; the best point met (the estimate itself included) is kept,
+        so the soft likelihood never falls."""
+        s = self.settings
+        if s.refine_steps == 0:
+            return estimate
+        arm_joint, which, reach = self._factor(j)
+        sphere = self._sphere(arm_joint, current)
+        pose = self._pose_for(arm_joint, estimate, current, dynamics, reach)
+        loss = _negated(
+            self.soft_log_likelihood(j, current, dynamics, obs, self.view_weights(which, pose))
+        )
+        optimiser = optax.chain(
+            optax.stateless(_unit_length),
+            optax.sgd(optax.exponential_decay(s.refine_rate, 1, s.refine_decay)),
+        )
+
+        def step(_, carry):
+            point, opt_state, best, best_loss = carry
+            value, grad = jax.value_and_grad(loss)(point)
+            better = value < best_loss
+            best = jnp.where(better, point, best)
+            best_loss = jnp.where(better, value, best_loss)
+            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+            updates, opt_state = optimiser.update(grad, opt_state, point)
+            point = optax.apply_updates(point, updates)
+            if sphere is not None:
+                point = sphere_project(point, *sphere)
+            return point, opt_state, best, best_loss
+
+        init = (estimate, optimiser.init(estimate), estimate, jnp.asarray(jnp.inf, estimate.dtype))
+        last, _, best, best_loss = lax.fori_loop(0, s.refine_steps, step, init)
+        return jnp.where(loss(last) < best_loss, last, best)
+
+    def move(self, key, j, x, means, parent_now, spread, current, dynamics, obs):
+        """Resample-move's moves (`mcmc_steps`): Metropolis-adjusted Langevin steps of the
+        joint's particles (each with its own predicted mean `means`, the extended target of
+        resample-move) towards the soft-histogram likelihood times the dynamics prior, in
+        the tangent plane of the bone-length sphere (a proper MH correction there: the
+        sphere's curvature over a step of a few mm is neglected). Returns the particles and
+        the mean acceptance rate."""
+        s = self.settings
+        arm_joint, which, reach = self._factor(j)
+        sphere = self._sphere(arm_joint, current)
+        pose = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, dynamics, reach)
+        ll = self.soft_log_likelihood(j, current, dynamics, obs, self.view_weights(which, pose))
+        if arm_joint == 0:
+            scale = spread * self.scene.root_scale
+        else:
+            scale = spread * self.step_tril
+        if sphere is not None:
+            centre, radius = sphere
+            means = jax.vmap(sphere_project, in_axes=(0, None, None))(means, centre, radius)
+
+        def log_target(point, mean):
+            z = jnp.linalg.solve(scale, point - mean)
+            return ll(point) - 0.5 * jnp.sum(z * z)
+
+        grad_target = jax.vmap(jax.value_and_grad(log_target))
+        eps = jnp.asarray(s.mcmc_step, x.dtype)
+
+        def flat(point, vector):
+            return vector if sphere is None else tangent(point, sphere[0], vector)
+
+        def log_q(to, frm, g_frm):
+            d = to - frm - 0.5 * eps * eps * jax.vmap(flat)(frm, g_frm)
+            return -0.5 * jnp.sum(d * d, axis=-1) / (eps * eps)
+
+        def one(carry, step_key):
+            x, value, grad, accepted = carry
+            noise_key, accept_key = jax.random.split(step_key)
+            noise = jax.random.normal(noise_key, x.shape, x.dtype)
+            drift = 0.5 * eps * eps * jax.vmap(flat)(x, grad)
+            proposal = x + drift + eps * jax.vmap(flat)(x, noise)
+            if sphere is not None:
+                proposal = jax.vmap(sphere_project, in_axes=(0, None, None))(proposal, *sphere)
+            new_value, new_grad = grad_target(proposal, means)
+            log_ratio = new_value - value + log_q(x, proposal, new_grad) - log_q(proposal, x, grad)
+            log_ratio = jnp.where(jnp.isfinite(log_ratio), log_ratio, -jnp.inf)
+            u = jax.random.uniform(accept_key, value.shape, x.dtype)
+            take = jnp.log(u) < log_ratio
+            x = jnp.where(take[:, None], proposal, x)
+            value = jnp.where(take, new_value, value)
+            grad = jnp.where(take[:, None], new_grad, grad)
+            return (x, value, grad, accepted + jnp.mean(take.astype(x.dtype))), None
+
+        value, grad = grad_target(x, means)
+        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+        keys = jax.random.split(key, s.mcmc_steps)
+        (x, _, _, accepted), _ = lax.scan(one, (x, value, grad, jnp.zeros((), x.dtype)), keys)
+        return x, accepted / s.mcmc_steps
+
+
+def _unit_length(updates, params=None):
+    """A gradient scaled to unit length (zero stays zero): the optimiser's steps are then
+    in mm, whatever the likelihood's scale."""
+    del params
+    norm = optax.tree.norm(updates)
+    return jax.tree.map(lambda g: g / jnp.maximum(norm, 1e-12), updates)
+
+
+def _negated(f):
+    return lambda point: -f(point)
