@@ -1,5 +1,6 @@
 """The cost budgets at N = 200 per joint, every default on: ms/frame and compilation, one
-view and three, the seed's filter beside the defaults, measured in one process.
+view and three, the seed's filter and the options of benchmarks/views.py beside the defaults,
+measured in one process.
 
     python benchmarks/cost.py
 
@@ -21,6 +22,16 @@ from run import chunk_timer
 import hjm_jax as hjm
 
 FRAMES = 64
+_DEFAULT = hjm.Settings()
+# The seed's filter, the defaults, and the options measured beside them (benchmarks/views.py).
+CONFIGURATIONS = {
+    "paper": hjm.Settings.paper(),
+    "default": _DEFAULT,
+    "views summed": _DEFAULT._replace(view_weighting="none"),
+    "views by discrimination": _DEFAULT._replace(view_weighting="discrimination"),
+    "refine 3 steps": _DEFAULT._replace(refine_steps=3),
+    "MCMC 1 step": _DEFAULT._replace(mcmc_steps=1),
+}
 
 
 def measure(seq, settings, repeats=5):
@@ -38,7 +49,7 @@ def main() -> None:
     for views in (1, 3):
         path = suite.render(root, "throw", 0, views, 180)
         seq = hjm.load_sequence(path)
-        for name, settings in (("paper", hjm.Settings.paper()), ("default", hjm.Settings())):
+        for name, settings in CONFIGURATIONS.items():
             compile_s, runs = measure(seq, settings)
             print(
                 f"| {views} | {name} | {np.median(runs):.2f} [{min(runs):.2f}, {max(runs):.2f}] "
