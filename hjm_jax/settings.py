@@ -26,6 +26,7 @@ HISTOGRAMS = ("hard", "soft")
 TERM_KINDS = ("similarity", "penalty")
 ESTIMATORS = ("mode", "mean")
 VIEW_WEIGHTINGS = ("none", "visibility", "discrimination")
+PROPOSALS = ("fixed", "motion")
 # Region samplers and priors (`hjm_jax.arm.likelihood`) and how many arm joints each reads.
 REGION_JOINTS = {
     "patch": 1,
@@ -207,6 +208,17 @@ class Settings(NamedTuple):
     # the image, narrow along the viewing ray, where one view sees almost nothing.
     root_sigma_across: float = 40.0
     root_sigma_along: float = 4.0
+    # The proposal's shape: "fixed" is eq. (8)'s noise (`sigma`, and the shoulder's across /
+    # along); "motion" adds, per joint and frame, the velocity model's recent residuals
+    # (`motion_gain` times their running covariance) and a spread along the predicted
+    # velocity (`motion_along` of its speed, as std), the added part's component along the
+    # first view's ray scaled by `motion_depth` with one view (it sees little of depth;
+    # several views see every direction); std at most `motion_max` mm per axis.
+    proposal: str = "fixed"
+    motion_gain: float = 1.0
+    motion_along: float = 0.3
+    motion_depth: float = 0.3
+    motion_max: float = 60.0
     # Velocity model, eqs. (11)-(12).
     velocity: str = "ar2"
     ar_history: int = 32  # frames of relative-velocity history the AR(2) fit uses
@@ -325,6 +337,7 @@ class Settings(NamedTuple):
             image_fraction=0.0,
             drift=0.0,
             view_weighting="none",
+            proposal="fixed",
         )
         return Settings(**{**seed, **changes})
 
@@ -336,6 +349,14 @@ class Settings(NamedTuple):
         _one_of("histogram", self.histogram, HISTOGRAMS)
         _one_of("estimator", self.estimator, ESTIMATORS)
         _one_of("view_weighting", self.view_weighting, VIEW_WEIGHTINGS)
+        _one_of("proposal", self.proposal, PROPOSALS)
+        if min(self.motion_gain, self.motion_along, self.motion_depth) < 0 or not (
+            self.motion_max > 0
+        ):
+            raise InputError(
+                "settings.motion_gain, motion_along and motion_depth must be at least 0, "
+                "motion_max positive"
+            )
         if self.refine_steps < 0 or self.mcmc_steps < 0:
             raise InputError("settings.refine_steps and mcmc_steps: must be at least 0")
         if not self.refine_rate > 0 or not 0 < self.refine_decay <= 1 or not self.mcmc_step > 0:

@@ -43,11 +43,11 @@ class ToyModel:
     def predict(self, j, x, parent_prev, parent_now, dynamics):
         return A * x
 
-    def perturb(self, key, j, x, parent_now, spread):
+    def perturb(self, key, j, x, parent_now, spread, dynamics):
         return x + jnp.sqrt(Q) * jax.random.normal(key, x.shape, x.dtype)
 
     def propose(self, key, j, means, parent_now, spread, current, dynamics, obs):
-        return self.perturb(key, j, means, parent_now, spread), jnp.zeros(means.shape[0])
+        return self.perturb(key, j, means, parent_now, spread, dynamics), jnp.zeros(means.shape[0])
 
     def log_likelihood(self, j, x, obs):
         return -0.5 * jnp.sum((obs[j] - x) ** 2, -1) / R

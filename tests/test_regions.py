@@ -226,8 +226,13 @@ def test_proposal_densities_integrate_to_one_over_the_sphere():
     assert area * g.mean() == pytest.approx(1.0, abs=0.1)
     means = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 16), jnp.float32)
     dynamics_density = jax.jit(seeding.log_dynamics_density)
-    p = np.exp(np.asarray(dynamics_density(u, means, centre, radius, 40.0)))
-    assert area * p.mean() == pytest.approx(1.0, abs=0.05)
+    # Isotropic (eq. 8's noise) and stretched along a direction (the motion-shaped proposal).
+    stretched = np.linalg.cholesky(
+        40.0 * np.eye(3) + 300.0 * np.outer([0.6, 0.0, 0.8], [0.6, 0, 0.8])
+    )
+    for tril in (np.sqrt(40.0) * np.eye(3), stretched):
+        p = np.exp(np.asarray(dynamics_density(u, means, centre, radius, jnp.asarray(tril))))
+        assert area * p.mean() == pytest.approx(1.0, abs=0.05)
     # Drawn points lie on the sphere and inside the window's cells of positive probability.
     x = seeding.draw(jax.random.PRNGKey(0), one, win, centre, radius, 500)
     assert np.allclose(np.linalg.norm(np.asarray(x - centre), axis=1), 250.0, atol=0.05)

@@ -79,9 +79,12 @@ def test_built_in_motions_are_human(name):
         # within the human range, and the elbow does bend (measured ranges 28-127 degrees)
         assert flexion.max() <= 150.0 + 1e-6 and flexion.max() - flexion.min() > 25.0
         speed = np.linalg.norm(np.diff(w, axis=0), axis=-1) * 60 / 1000  # m/s
-        assert speed.max() < 3.6, speed.max()
-        if name == "walk":
+        # A jab's fist peaks at 8-10 m/s in captured boxing; everything else stays below 3.6.
+        assert speed.max() < (9.5 if name == "jab" else 3.6), speed.max()
+        if name in ("walk", "approach"):
             assert np.linalg.norm(s[-1] - s[0]) > 1000.0
+        if name == "approach":  # towards the camera (it looks along +y)
+            assert s[-1, 1] - s[0, 1] < -1000.0
     fast = max(
         np.linalg.norm(
             np.diff(motions.built_in("throw", 240, 60, s)["right_wrist"], axis=0), axis=-1
@@ -89,6 +92,13 @@ def test_built_in_motions_are_human(name):
         for s in range(3)
     )
     assert fast * 60 / 1000 > 2.0  # throws reach fast wrist speeds
+    # Jabs move the wrist 100-150 mm between frames at 60 Hz at their fastest (measured
+    # 127-133 mm over seeds 0-3), as captured boxing does.
+    jabs = [
+        np.linalg.norm(np.diff(motions.built_in("jab", 240, 60, s)["right_wrist"], axis=0), axis=-1)
+        for s in range(3)
+    ]
+    assert all(100.0 < j.max() < 150.0 for j in jabs)
 
 
 def test_synth_deterministic_and_complete(tmp_path, capsys):

@@ -22,12 +22,20 @@ class VelocityState(NamedTuple):
         history: (H, K, 3) relative velocities, newest first, mm per frame.
         count: number of velocities recorded so far (saturates at H).
         mean: (K, 3) predicted relative velocity for the next frame.
+        surprise: (K, 3, 3) running mean (exponential, `SURPRISE_RATE` per frame) of the outer
+            products of the prediction's residuals: how far each joint's relative motion has
+            recently strayed from what the model predicted, mm^2 per frame.
     """
 
     previous: Float[Array, "joints 3"]
     history: Float[Array, "history joints 3"]
     count: Int[Array, ""]
     mean: Float[Array, "joints 3"]
+    surprise: Float[Array, "joints 3 3"]
+
+
+# The residuals' running mean forgets at this rate per frame (a memory of about 5 frames).
+SURPRISE_RATE = 0.2
 
 
 def propagate(
@@ -49,6 +57,7 @@ def init_velocity(estimates: Float[Array, "joints 3"], history: int) -> Velocity
         history=jnp.zeros((history, *estimates.shape), estimates.dtype),
         count=jnp.zeros((), jnp.int32),
         mean=zeros,
+        surprise=jnp.zeros((*estimates.shape, 3), estimates.dtype),
     )
 
 
@@ -147,4 +156,9 @@ def update_velocity(
     mean = predict_relative(
         history, count, model=model, ridge=ridge, max_root=max_root, max_speed=max_speed
     )
-    return VelocityState(previous=estimates, history=history, count=count, mean=mean)
+    residual = rel - state.mean
+    outer = residual[:, :, None] * residual[:, None, :]
+    surprise = (1.0 - SURPRISE_RATE) * state.surprise + SURPRISE_RATE * outer
+    return VelocityState(
+        previous=estimates, history=history, count=count, mean=mean, surprise=surprise
+    )

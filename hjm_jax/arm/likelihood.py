@@ -550,30 +550,16 @@ def term_scores(
     references: Float[Array, "views references cells"],
     view_weights: Float[Array, " views"],
     pose: Float[Array, "3 3"],
-    kind: str | None = None,
-    geometry: Geometry | None = None,
-    background: UInt32[Array, "views height width"] | None = None,
-    template_references: Float[Array, "views references samples 4"] | None = None,
+    *rest,
+    **named,
 ) -> Float[Array, " terms"]:
     """Per term of `which`: the view-weighted sum of its similarities (0 in a view where the
-    region's joints are not visible), or a prior's penalty, for one arm pose. A term
-    against the background compares its region in `frames` with the same region in
-    `background`."""
-    terms = tuple(table.terms[i] for i in which)
+    region's joints are not visible), or a prior's penalty, for one arm pose; the other
+    arguments as `view_scores`' (kind, geometry, background, template references)."""
     per_view = view_scores(
-        settings,
-        table,
-        which,
-        frames,
-        cameras,
-        references,
-        pose,
-        kind,
-        geometry,
-        background,
-        template_references,
+        settings, table, which, frames, cameras, references, pose, *rest, **named
     )
-    return reduce_views(terms, per_view, view_weights)
+    return reduce_views(tuple(table.terms[i] for i in which), per_view, view_weights)
 
 
 def view_scores(
@@ -590,7 +576,8 @@ def view_scores(
     template_references: Float[Array, "views references samples 4"] | None = None,
 ) -> Float[Array, "terms views"]:
     """Per term of `which` and view: its similarity there (0 where the region's joints are not
-    visible); a prior's penalty, which no view sees, in every column."""
+    visible); a prior's penalty, which no view sees, in every column. A term against the
+    background compares its region in `frames` with the same region in `background`."""
     histogram = [i for i in which if table.terms[i].region in HISTOGRAM_REGIONS]
     image = [i for i in histogram if table.reference_of[i] >= 0]
     against = [i for i in histogram if table.reference_of[i] < 0]

@@ -195,10 +195,12 @@ class ArmModel:
             max_speed=s.max_speed,
         )
         # A lost joint holds still: no velocity is predicted for it, and its lost frames'
-        # motion (not observed) stays out of the history the velocity model is fitted on.
+        # motion (not observed) stays out of the history the velocity model is fitted on and
+        # of its residuals.
         return new._replace(
             history=jnp.where(lost[None, :, None], dynamics.history, new.history),
             mean=jnp.where(lost[:, None], 0.0, new.mean),
+            surprise=jnp.where(lost[:, None, None], dynamics.surprise, new.surprise),
         )
 
     def _relative_mean(self, state: ArmState, j: int) -> Float[Array, " 3"]:
@@ -214,10 +216,33 @@ class ArmModel:
             return x + mean
         return x + (parent_now - parent_prev + mean)
 
-    def perturb(self, key: PRNGKeyArray, j, x, parent_now, spread):
+    def noise_tril(self, j, dynamics: ArmState) -> Float[Array, "3 3"]:
+        """Square root of joint j's proposal covariance this frame, before the recovery's
+        `spread`: eq. (8)'s (the shoulder's shaped across / along the first view), plus with
+        `proposal="motion"` the velocity model's recent residuals and a spread along the
+        predicted velocity, their depth part shrunk in one view, capped at `motion_max`."""
+        s = self.settings
+        base = self.scene.root_scale if self.chain.tracked[j] == 0 else self.step_tril
+        if s.proposal == "fixed":
+            return base
+        mean = self._relative_mean(dynamics, j)
+        motion = s.motion_gain * dynamics.velocity.surprise[j] + s.motion_along**2 * (
+            mean[:, None] * mean[None, :]
+        )
+        if self.scene.references.shape[0] == 1:
+            rotation = self.scene.cameras.R[0]
+            shrink = jnp.asarray([1.0, 1.0, s.motion_depth], jnp.float32)
+            in_camera = rotation @ motion @ rotation.T * shrink[:, None] * shrink[None, :]
+            motion = rotation.T @ in_camera @ rotation
+        cap = 3.0 * s.motion_max**2
+        motion = motion * jnp.minimum(1.0, cap / jnp.maximum(jnp.trace(motion), 1e-6))
+        cov = base @ base.T + motion + 1e-3 * jnp.eye(3, dtype=jnp.float32)
+        return jnp.linalg.cholesky(cov)
+
+    def perturb(self, key: PRNGKeyArray, j, x, parent_now, spread, dynamics):
         """Eq. (8)'s noise, then eq. (9): back onto the bone-length sphere (not the root)."""
         arm_joint = self.chain.tracked[j]
-        tril = self.scene.root_scale if arm_joint == 0 else self.step_tril
+        tril = self.noise_tril(j, dynamics)
         x = x + jax.random.normal(key, x.shape, x.dtype) @ (spread * tril).T
         if arm_joint == 0:
             return x
@@ -231,7 +256,7 @@ class ArmModel:
         `image_term`, a share `image_fraction` drawn from the image (`seeding`), with every
         particle's log(prior / proposal) under the mixture of the two."""
         s = self.settings
-        x = self.perturb(key, j, means, parent_now, spread)
+        x = self.perturb(key, j, means, parent_now, spread, dynamics)
         zeros = jnp.zeros(x.shape[0], x.dtype)
         image = self._image_term()
         arm_joint = self.chain.tracked[j]
@@ -247,8 +272,8 @@ class ArmModel:
         drawn = seeding.draw(jax.random.fold_in(key, 1), cam, win, centre, radius, num)
         usable = jnp.any(jnp.isfinite(win.log_prob))
         mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
-        variance = jnp.mean(jnp.asarray(s.sigma, jnp.float32)) * spread * spread
-        log_p = seeding.log_dynamics_density(mixed, means, centre, radius, variance)
+        tril = spread * self.noise_tril(j, dynamics)
+        log_p = seeding.log_dynamics_density(mixed, means, centre, radius, tril)
         log_g = seeding.log_density(cam, win, centre, mixed)
         r = s.image_fraction
         log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
@@ -283,21 +308,10 @@ class ArmModel:
         return jnp.stack(rows)
 
     def _scores(self, which, pose, obs, state: ArmState, kind=None):
-        s = self.scene
-        return likelihood.term_scores(
-            self.settings,
-            self.table,
-            which,
-            obs,
-            s.cameras,
-            state.references,
-            s.view_weights,
-            pose,
-            kind,
-            s.geometry,
-            state.background,
-            s.templates,
-        )
+        """(T,) per-term scores of one arm pose, the views summed by the sequence's weights."""
+        terms = tuple(self.table.terms[i] for i in which)
+        per_view = self._view_scores(which, pose, obs, state, kind)
+        return likelihood.reduce_views(terms, per_view, self.scene.view_weights)
 
     def _view_scores(self, which, pose, obs, state: ArmState, kind=None):
         """(T, V) per-term, per-view scores of one arm pose."""
@@ -458,10 +472,7 @@ class ArmModel:
         sphere = self._sphere(arm_joint, current)
         pose = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, dynamics, reach)
         ll = self.soft_log_likelihood(j, current, dynamics, obs, self.view_weights(which, pose))
-        if arm_joint == 0:
-            scale = spread * self.scene.root_scale
-        else:
-            scale = spread * self.step_tril
+        scale = spread * self.noise_tril(j, dynamics)
         if sphere is not None:
             centre, radius = sphere
             means = jax.vmap(sphere_project, in_axes=(0, None, None))(means, centre, radius)

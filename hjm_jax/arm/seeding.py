@@ -185,14 +185,43 @@ def log_dynamics_density(
     means: Float[Array, "particles 3"],
     centre: Float[Array, " 3"],
     radius: Float[Array, ""],
-    variance: Float[Array, ""],
+    scale_tril: Float[Array, "3 3"],
 ) -> Float[Array, " points"]:
     """Log density (per mm^2 of the sphere) of the dynamics proposal at points on the sphere:
-    the mixture over particles of isotropic Gaussians of `variance` around each predicted
-    mean moved onto the sphere, in the tangent plane (good while the noise is small beside
-    the bone)."""
+    the mixture over particles of Gaussians of covariance L L^T (`scale_tril`, the noise
+    `perturb` adds) around each predicted mean moved onto the sphere, each seen in the
+    tangent plane there (good while the noise is small beside the bone)."""
     off = means - centre
-    on = centre + off * (radius / jnp.maximum(jnp.linalg.norm(off, axis=-1, keepdims=True), 1e-6))
-    d2 = jnp.sum((points[:, None, :] - on[None, :, :]) ** 2, axis=-1)
-    log_k = -0.5 * d2 / variance - jnp.log(2.0 * jnp.pi * variance)
+    normal = off / jnp.maximum(jnp.linalg.norm(off, axis=-1, keepdims=True), 1e-6)
+    on = centre + radius * normal
+    basis = jax.vmap(tangent_basis)(normal)  # (N, 3, 2)
+    cov = scale_tril @ scale_tril.T
+    plane = jnp.einsum("nka,kl,nlb->nab", basis, cov, basis)  # (N, 2, 2)
+    det = plane[:, 0, 0] * plane[:, 1, 1] - plane[:, 0, 1] * plane[:, 1, 0]
+    inv = (
+        jnp.stack(
+            [
+                jnp.stack([plane[:, 1, 1], -plane[:, 0, 1]], -1),
+                jnp.stack([-plane[:, 1, 0], plane[:, 0, 0]], -1),
+            ],
+            -2,
+        )
+        / det[:, None, None]
+    )
+    d = points[:, None, :] - on[None, :, :]
+    u = jnp.einsum("mnk,nka->mna", d, basis)
+    # The offset along the normal (second order near the mean) keeps the far side of the
+    # sphere, whose tangent offset is small too, from counting as near.
+    along = jnp.einsum("mnk,nk->mn", d, normal)
+    normal_variance = jnp.einsum("nk,kl,nl->n", normal, cov, normal)
+    mahalanobis = jnp.einsum("mna,nab,mnb->mn", u, inv, u) + along**2 / normal_variance[None]
+    log_k = -0.5 * mahalanobis - jnp.log(2.0 * jnp.pi) - 0.5 * jnp.log(det)[None, :]
     return jax.nn.logsumexp(log_k, axis=1) - jnp.log(float(means.shape[0]))
+
+
+def tangent_basis(normal: Float[Array, " 3"]) -> Float[Array, "3 2"]:
+    """Two orthonormal vectors (columns) perpendicular to the unit vector `normal`."""
+    helper = jnp.where(jnp.abs(normal[2]) < 0.9, jnp.array([0.0, 0.0, 1.0]), jnp.eye(3)[0])
+    first = jnp.cross(normal, helper)
+    first = first / jnp.linalg.norm(first)
+    return jnp.stack([first, jnp.cross(normal, first)], axis=-1)

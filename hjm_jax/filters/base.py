@@ -57,7 +57,7 @@ class ChainModel(Protocol):
     ) -> Float[Array, "particles dim"]:
         """Deterministic part of joint j's proposal: where each particle is expected to be."""
 
-    def perturb(self, key: PRNGKeyArray, j: int, x, parent_now, spread) -> Array:
+    def perturb(self, key: PRNGKeyArray, j: int, x, parent_now, spread, dynamics) -> Array:
         """Random part of the proposal: noise scaled by `spread` (>= 1 widens it), then any
         constraint (the bone-length sphere). Annealed layers perturb again with less."""
 

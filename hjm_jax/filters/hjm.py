@@ -84,7 +84,7 @@ def make_hjm_filter(
                 select_key, x, soft, resampler=resampler, threshold=float("inf")
             )
             spread = state.spread[j] * jnp.power(layer_shrink, layer.astype(x.dtype))
-            moved = model.perturb(move_key, j, moved, parent_now, spread)
+            moved = model.perturb(move_key, j, moved, parent_now, spread, state.dynamics)
             first = layer == 0
             x = jnp.where(first, x, moved)
             base = jnp.where(first, base, uniform)

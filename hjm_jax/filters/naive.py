@@ -58,7 +58,9 @@ def make_naive_filter(
             parent_prev = prev[:, parent] if parent >= 0 else None
             parent_now = joints[parent] if parent >= 0 else None
             x = model.predict(j, prev[:, j], parent_prev, parent_now, state.dynamics)
-            joints.append(model.perturb(propose_keys[j], j, x, parent_now, state.spread[j]))
+            joints.append(
+                model.perturb(propose_keys[j], j, x, parent_now, state.spread[j], state.dynamics)
+            )
         x = jnp.stack(joints, axis=1)
         scored = model.score_chain(x, state.dynamics, obs)
         ll, (top_ll, top_sim), lost_all = best_of(scored, model.lost_similarity)

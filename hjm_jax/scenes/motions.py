@@ -207,18 +207,44 @@ def box(num: int, fps: float, rng) -> dict[str, np.ndarray]:
     return _body_points(body, elbow, wrist, rng)
 
 
+def jab(num: int, fps: float, rng) -> dict[str, np.ndarray]:
+    """Fast jabs, as captured boxing moves: the fist shoots out in about a tenth of a second
+    (the wrist 100-150 mm between frames at 60 Hz at its fastest) and snaps back."""
+    guard = (0.7, 1.4, 2.2, 0.1)
+    phases = [(0.09, (1.45, 1.45, 0.15, 0.0)), (0.14, guard), (0.3, guard)]
+    ang = _cycles(num, fps, rng, 0.6, phases)
+    body = _standing(num, rng)
+    elbow, wrist = arm_from_angles(body, _bones(rng), *ang.T)
+    return _body_points(body, elbow, wrist, rng)
+
+
 def walk(num: int, fps: float, rng) -> dict[str, np.ndarray]:
     """Walking across the view (1.2 to 1.6 m travelled): the shoulder moves, bobs and sways,
     the arm swings forward and back."""
+    return _walk(num, fps, rng, np.array([1.0, 0.0, 0.0]))
+
+
+def approach(num: int, fps: float, rng) -> dict[str, np.ndarray]:
+    """Walking towards the camera (1.2 to 1.6 m travelled along the view): the subject grows
+    in the image as the shoulder comes nearer, the arm swings."""
+    return _walk(num, fps, rng, np.array([0.0, -1.0, 0.0]))
+
+
+def _walk(num: int, fps: float, rng, heading: np.ndarray) -> dict[str, np.ndarray]:
+    """Walking along `heading` (horizontal unit vector), centred on the standing shoulder."""
     t = np.arange(num) / fps
     distance = rng.uniform(1200.0, 1600.0)
     progress = distance * (t / max(t[-1], 1e-6))
     step = rng.uniform(0.85, 1.05)  # arm-swing cycles per second
-    start = np.array([-200.0 - distance / 2, 0.0, 1450.0])
-    shoulder = start + np.stack(
-        [progress, 10.0 * np.sin(2 * np.pi * step * t), 15.0 * np.sin(4 * np.pi * step * t)], -1
+    start = np.array([-200.0, 0.0, 1450.0]) - heading * distance / 2
+    side = np.cross(UP, heading)
+    shoulder = (
+        start
+        + progress[:, None] * heading
+        + (10.0 * np.sin(2 * np.pi * step * t))[:, None] * side
+        + (15.0 * np.sin(4 * np.pi * step * t))[:, None] * UP
     )
-    body = Body(shoulder, np.broadcast_to([1.0, 0.0, 0.0], (num, 3)).copy())
+    body = Body(shoulder, np.broadcast_to(heading, (num, 3)).copy())
     swing = np.sin(2 * np.pi * step * t)
     # The swing is a signed pitch in the walking plane, turned into the body-frame angles.
     forward = 0.4 * swing
@@ -239,6 +265,8 @@ BUILT_IN: dict[str, tuple[Callable, str]] = {
     "throw": (throw, "overarm throws, wrist up to ~3 m/s"),
     "box": (box, "boxing jabs towards the camera"),
     "walk": (walk, "walking across the view, the shoulder travels over a metre"),
+    "approach": (approach, "walking towards the camera, over a metre"),
+    "jab": (jab, "fast boxing jabs towards the camera, wrist up to ~9 m/s"),
 }
 
 

@@ -1,0 +1,152 @@
+"""The search on fast motion: annealed layers x the proposal's shape x image-driven proposals,
+in one view and three, on fast-motion families rendered under realistic conditions.
+
+    python benchmarks/search.py                       # 1 and 3 views, 2 seeds per family
+    python benchmarks/search.py --views 3 --only "default,motion proposal"
+    python benchmarks/search.py --json out.json
+
+Families (60 Hz, 180 frames, `suite.py`'s realistic renders: a small subject 3-5 m away in
+plain clothing over a real photograph, skew and distortion, an occluder every other seed):
+`jab` (the wrist 100-150 mm between frames at its fastest), `throw`, `walk` (across the view,
+the shoulder travels 1.2-1.6 m) and `approach` (the same towards the camera). Reported per
+configuration: shoulder, elbow and wrist mean 3D error (mm) and elbow/wrist image error in
+view 0 (px) averaged over the sequences, the worst sequence's image error, the walking
+shoulder's error in the first camera's image plane over the last 10 frames (mm, after the
+whole walk), the do-nothing track (the initial pose held) beside them, ms/frame (median over
+sequences, compilation excluded) and the first call (s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import suite
+
+import hjm_jax as hjm
+
+FAMILIES = ("jab", "throw", "walk", "approach")
+WALKS = ("walk", "approach")
+
+
+def configurations() -> dict[str, tuple[int, hjm.Settings]]:
+    """name -> (N per joint, settings): the defaults, each search option alone and together,
+    and layers traded for particles at about equal time."""
+    d = hjm.Settings()
+    fixed = d._replace(proposal="fixed")
+    motion = d._replace(proposal="motion")
+    return {
+        "default": (200, d),
+        "fixed proposal": (200, fixed),
+        "motion proposal": (200, motion),
+        "fixed, no image proposals": (200, fixed._replace(image_fraction=0.0)),
+        "motion, no image proposals": (200, motion._replace(image_fraction=0.0)),
+        "fixed, 2 layers": (200, fixed._replace(layers=2)),
+        "motion, 2 layers": (200, motion._replace(layers=2)),
+        "motion, image fraction 0.5": (200, motion._replace(image_fraction=0.5)),
+        "motion, 2 layers, N=100 (equal time)": (100, motion._replace(layers=2)),
+    }
+
+
+def shoulder_in_plane(joints: np.ndarray, seq, last: int = 10) -> float:
+    """Mean shoulder error over the last `last` frames in the first camera's image plane
+    (its x and y axes), mm."""
+    d = (joints[-last:, 0] - seq.truth[-last:, 0]) @ np.asarray(seq.cameras[0].R).T
+    return float(np.linalg.norm(d[:, :2], axis=-1).mean())
+
+
+def run(paths, particles, settings, seed=0):
+    rows, times, first = [], [], float("nan")
+    for i, path in enumerate(paths):
+        seq = hjm.load_sequence(path)
+        t0 = time.perf_counter()
+        track = hjm.track(seq, particles=particles, seed=seed, settings=settings)
+        dt = time.perf_counter() - t0
+        if i == 0:
+            first = dt
+        else:
+            times.append(1000.0 * dt / seq.num_frames)
+        e, h = suite.errors(track.joints, seq), suite.errors(suite.hold(seq), seq)
+        row = {"sequence": path.name, "px": e["px"], "mm": e["mm"], "hold_mm": h["mm"]}
+        if suite.motion_of(path) in WALKS:
+            row["shoulder_plane"] = shoulder_in_plane(track.joints, seq)
+            row["hold_shoulder_plane"] = shoulder_in_plane(suite.hold(seq), seq)
+        rows.append(row)
+    return rows, float(np.median(times)) if times else float("nan"), first
+
+
+def summary(rows) -> dict:
+    mm = np.array([[r["mm"][j] for j in suite.JOINTS] for r in rows])
+    hold = np.array([[r["hold_mm"][j] for j in suite.JOINTS] for r in rows])
+    px = np.array([[r["px"]["elbow"], r["px"]["wrist"]] for r in rows])
+    walks = [r["shoulder_plane"] for r in rows if "shoulder_plane" in r]
+    hold_walks = [r["hold_shoulder_plane"] for r in rows if "hold_shoulder_plane" in r]
+    return {
+        "mm": mm.mean(0).tolist(),
+        "hold_mm": hold.mean(0).tolist(),
+        "elbow_px": px[:, 0].mean(),
+        "wrist_px": px[:, 1].mean(),
+        "worst_px": px.max(),
+        "over_10px": int(np.sum(px.max(1) > 10)),
+        "within_25mm": int(np.sum(mm[:, 1:].max(1) <= 25)),
+        "walk_shoulder_plane": max(walks) if walks else float("nan"),
+        "hold_walk_shoulder_plane": max(hold_walks) if hold_walks else float("nan"),
+        "n": len(rows),
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=str(suite.DEFAULT_ROOT), help="the rendered suite's cache")
+    p.add_argument("--views", default="1,3", help="view counts, comma-separated")
+    p.add_argument("--seeds", type=int, default=2, help="seeds per family")
+    p.add_argument("--frames", type=int, default=180)
+    p.add_argument("--only", help="comma-separated configuration names")
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    configs = configurations()
+    if args.only:
+        configs = {k: configs[k] for k in args.only.split(",")}
+    results = {}
+    print(
+        "\n| views | configuration | shoulder / elbow / wrist mm | elbow px | wrist px "
+        "| worst px | seqs > 10 px | seqs <= 25 mm | walking shoulder, image plane mm "
+        "| ms/frame | first call s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for views in (int(v) for v in args.views.split(",")):
+        paths = suite.build(
+            Path(args.data),
+            motions=FAMILIES,
+            seeds=tuple(range(args.seeds)),
+            views=(views,),
+            frames=args.frames,
+            quiet=True,
+        )
+        shown_hold = False
+        for name, (particles, settings) in configs.items():
+            rows, ms, first = run(paths, particles, settings)
+            s = summary(rows)
+            results[f"{views} views, {name}"] = {"summary": s, "ms_per_frame": ms, "rows": rows}
+            if not shown_hold:
+                shown_hold = True
+                print(
+                    f"| {views} | do nothing | {' / '.join(f'{v:.0f}' for v in s['hold_mm'])} "
+                    f"| | | | | | {s['hold_walk_shoulder_plane']:.0f} | | |"
+                )
+            print(
+                f"| {views} | {name} | {' / '.join(f'{v:.0f}' for v in s['mm'])} "
+                f"| {s['elbow_px']:.1f} | {s['wrist_px']:.1f} | {s['worst_px']:.1f} "
+                f"| {s['over_10px']}/{s['n']} | {s['within_25mm']}/{s['n']} "
+                f"| {s['walk_shoulder_plane']:.0f} | {ms:.2f} | {first:.1f} |",
+                flush=True,
+            )
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
