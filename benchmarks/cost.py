@@ -2,7 +2,8 @@
 view and three, the seed's filter and the options of benchmarks/views.py beside the defaults,
 measured in one process.
 
-    python benchmarks/cost.py
+    python benchmarks/cost.py                  # every configuration
+    python benchmarks/cost.py paper default    # those named
 
 One chunk of 64 frames of a realistic rendered sequence on the device (decoding apart);
 compile s is the first call (tracing and XLA, the start program and the chunk program);
@@ -28,6 +29,9 @@ CONFIGURATIONS = {
     "paper": hjm.Settings.paper(),
     "default": _DEFAULT,
     "views summed": _DEFAULT._replace(view_weighting="none"),
+    "fixed proposal with image proposals (the former default)": _DEFAULT._replace(
+        proposal="fixed", image_fraction=0.25
+    ),
     "views by discrimination": _DEFAULT._replace(view_weighting="discrimination"),
     "refine 3 steps": _DEFAULT._replace(refine_steps=3),
     "MCMC 1 step": _DEFAULT._replace(mcmc_steps=1),
@@ -44,12 +48,14 @@ def measure(seq, settings, repeats=5):
     return start_s + first - np.median(runs) * FRAMES / 1000, runs
 
 
-def main() -> None:
+def main(names=()) -> None:
+    """Every configuration, or those named."""
+    configs = {k: v for k, v in CONFIGURATIONS.items() if not names or k in names}
     root = suite.DEFAULT_ROOT
     for views in (1, 3):
         path = suite.render(root, "throw", 0, views, 180)
         seq = hjm.load_sequence(path)
-        for name, settings in CONFIGURATIONS.items():
+        for name, settings in configs.items():
             compile_s, runs = measure(seq, settings)
             print(
                 f"| {views} | {name} | {np.median(runs):.2f} [{min(runs):.2f}, {max(runs):.2f}] "
@@ -61,4 +67,4 @@ def main() -> None:
 if __name__ == "__main__":
     print(f"| views | settings | ms/frame | compile s |  ({jax.__version__}, {sys.platform})")
     print("|---|---|---|---|")
-    main()
+    main(sys.argv[1:])

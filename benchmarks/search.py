@@ -42,12 +42,12 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "default": (200, d),
         "fixed proposal": (200, fixed),
         "motion proposal": (200, motion),
-        "fixed, no image proposals": (200, fixed._replace(image_fraction=0.0)),
-        "motion, no image proposals": (200, motion._replace(image_fraction=0.0)),
-        "fixed, 2 layers": (200, fixed._replace(layers=2)),
-        "motion, 2 layers": (200, motion._replace(layers=2)),
-        "motion, image fraction 0.5": (200, motion._replace(image_fraction=0.5)),
-        "motion, 2 layers, N=100 (equal time)": (100, motion._replace(layers=2)),
+        "fixed without image proposals": (200, fixed._replace(image_fraction=0.0)),
+        "motion without image proposals": (200, motion._replace(image_fraction=0.0)),
+        "fixed + 2 layers": (200, fixed._replace(layers=2)),
+        "motion + 2 layers": (200, motion._replace(layers=2)),
+        "motion + image fraction 0.5": (200, motion._replace(image_fraction=0.5)),
+        "motion + 2 layers at N=100 (equal time)": (100, motion._replace(layers=2)),
     }
 
 

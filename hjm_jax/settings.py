@@ -214,7 +214,7 @@ class Settings(NamedTuple):
     # velocity (`motion_along` of its speed, as std), the added part's component along the
     # first view's ray scaled by `motion_depth` with one view (it sees little of depth;
     # several views see every direction); std at most `motion_max` mm per axis.
-    proposal: str = "fixed"
+    proposal: str = "motion"
     motion_gain: float = 1.0
     motion_along: float = 0.3
     motion_depth: float = 0.3
@@ -280,7 +280,7 @@ class Settings(NamedTuple):
     # looks like that term's reference, over a grid of `image_grid`^2 cells the joint can
     # reach, cells weighted exp(image_sharpness * back-projection); weights corrected by
     # prior / proposal. 0 turns it off.
-    image_fraction: float = 0.25
+    image_fraction: float = 0.0  # measured: with the motion-shaped proposal it did not pay
     image_term: str = "hand_disc"
     image_grid: int = 16
     image_sharpness: float = 20.0

@@ -71,7 +71,7 @@ def _run_sharded(devices: int, fraction: float = 0.0) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("fraction", [0.25])  # the default's image-driven proposals on
+@pytest.mark.parametrize("fraction", [0.25])  # with the image-driven proposals (off by default)
 def test_sharding_over_two_devices_changes_nothing(fraction):
     """Bit-identical with and without the image-driven proposals (whose rounding differed,
     and tracks diverged by up to 60 mm, when the devices ran one program over a mesh)."""

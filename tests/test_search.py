@@ -93,7 +93,7 @@ def test_motion_proposal_covariance_matches_its_formula(views):
         want = np.diag(s.sigma) + motion + 1e-3 * np.eye(3)
         tril = np.asarray(model.noise_tril(j, dyn))
         np.testing.assert_allclose(tril @ tril.T, want, rtol=1e-4, atol=1e-3)
-    fixed = _model(Settings(), views)
+    fixed = _model(Settings(proposal="fixed"), views)
     np.testing.assert_allclose(
         np.asarray(fixed.noise_tril(2, _dynamics(fixed, surprise, mean))),
         np.diag(np.sqrt(Settings().sigma)),
