@@ -199,20 +199,20 @@ def throw(num: int, fps: float, rng) -> dict[str, np.ndarray]:
 
 def box(num: int, fps: float, rng) -> dict[str, np.ndarray]:
     """Boxing jabs: from the guard, the fist shoots forward (towards the camera) and back."""
-    guard = (0.7, 1.4, 2.2, 0.1)
-    phases = [(0.24, (1.45, 1.45, 0.15, 0.0)), (0.3, guard), (0.35, guard)]
-    ang = _cycles(num, fps, rng, 0.8, phases)
-    body = _standing(num, rng)
-    elbow, wrist = arm_from_angles(body, _bones(rng), *ang.T)
-    return _body_points(body, elbow, wrist, rng)
+    return _jabs(num, fps, rng, out=0.24, back=0.3, hold=0.35, period=0.8)
 
 
 def jab(num: int, fps: float, rng) -> dict[str, np.ndarray]:
     """Fast jabs, as captured boxing moves: the fist shoots out in about a tenth of a second
     (the wrist 100-150 mm between frames at 60 Hz at its fastest) and snaps back."""
+    return _jabs(num, fps, rng, out=0.09, back=0.14, hold=0.3, period=0.6)
+
+
+def _jabs(num, fps, rng, *, out, back, hold, period) -> dict[str, np.ndarray]:
+    """Jabs from the guard: out in `out` s, back in `back`, the guard held `hold`."""
     guard = (0.7, 1.4, 2.2, 0.1)
-    phases = [(0.09, (1.45, 1.45, 0.15, 0.0)), (0.14, guard), (0.3, guard)]
-    ang = _cycles(num, fps, rng, 0.6, phases)
+    phases = [(out, (1.45, 1.45, 0.15, 0.0)), (back, guard), (hold, guard)]
+    ang = _cycles(num, fps, rng, period, phases)
     body = _standing(num, rng)
     elbow, wrist = arm_from_angles(body, _bones(rng), *ang.T)
     return _body_points(body, elbow, wrist, rng)
