@@ -10,6 +10,16 @@ from jaxtyping import Array, Float
 _FALLBACK = (0.0, 0.0, -1.0)
 
 
+def _direction(d: Float[Array, " 3"]) -> tuple[Float[Array, " 3"], Float[Array, ""]]:
+    """`d` (or `_FALLBACK` where it is degenerate) and its inverse length: their product is
+    a unit vector, safe at d = 0 for values and gradients alike."""
+    norm2 = jnp.sum(d * d)
+    safe = norm2 > 1e-12
+    d = jnp.where(safe, d, jnp.asarray(_FALLBACK, d.dtype))
+    # Double `where`: the gradient of rsqrt must not see the degenerate norm either.
+    return d, jnp.where(safe, lax.rsqrt(jnp.where(safe, norm2, 1.0)), 1.0)
+
+
 def sphere_project(
     point: Float[Array, " 3"], centre: Float[Array, " 3"], radius: Float[Array, ""]
 ) -> Float[Array, " 3"]:
@@ -17,12 +27,7 @@ def sphere_project(
 
     Safe at the degenerate point: a point at the centre goes to `centre + radius * (0, 0, -1)`.
     """
-    d = point - centre
-    norm2 = jnp.sum(d * d)
-    safe = norm2 > 1e-12
-    d = jnp.where(safe, d, jnp.asarray(_FALLBACK, d.dtype))
-    # Double `where`: the gradient of rsqrt must not see the degenerate norm either.
-    inv_norm = jnp.where(safe, lax.rsqrt(jnp.where(safe, norm2, 1.0)), 1.0)
+    d, inv_norm = _direction(point - centre)
     return centre + d * (radius * inv_norm)
 
 
@@ -30,10 +35,6 @@ def tangent(
     point: Float[Array, " 3"], centre: Float[Array, " 3"], vector: Float[Array, " 3"]
 ) -> Float[Array, " 3"]:
     """`vector`'s part in the tangent plane at `point` of the sphere around `centre`."""
-    d = point - centre
-    norm2 = jnp.sum(d * d)
-    safe = norm2 > 1e-12
-    n = jnp.where(safe, d, jnp.asarray(_FALLBACK, d.dtype))
-    inv_norm = jnp.where(safe, lax.rsqrt(jnp.where(safe, norm2, 1.0)), 1.0)
-    n = n * inv_norm
+    d, inv_norm = _direction(point - centre)
+    n = d * inv_norm
     return vector - jnp.dot(vector, n) * n

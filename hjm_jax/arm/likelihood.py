@@ -178,9 +178,7 @@ def edge_scores(settings, frames, cameras, terms, pose, geometry):
     num_views = uv.shape[0]
     out = []
     for i, t in enumerate(terms):
-        inner, outer = jax.vmap(
-            lambda p, w, t=t: edge_points(settings, p[np.asarray(t.joints)], w)
-        )(uv, widths[:, i])
+        inner, outer = _edge_pairs(settings, t, uv, widths[:, i])
         pts = jnp.concatenate([inner, outer], axis=1)  # (V, 2S, 2)
         views = jnp.arange(num_views, dtype=jnp.int32)
         colours, inside = appearance.region_colours(
@@ -243,6 +241,20 @@ def term_table(settings: Settings, chain: Chain) -> Table:
     return Table(terms, tuple(references), tuple(reference_of))
 
 
+def _region_points(settings: Settings, term: Term, uv, widths, density: int) -> Points:
+    """A term's region in every view: (V, S) sample xs, ys and kernel weights, from the
+    views' (V, J, 2) joint projections and the region's (V,) widths."""
+    joints = np.asarray(term.joints)
+    sampler = REGIONS[term.region]
+    return jax.vmap(lambda p, w: sampler(settings, p[joints], w, density))(uv, widths)
+
+
+def _edge_pairs(settings: Settings, term: Term, uv, widths):
+    """An edges term's (inner, outer) sample pairs in every view, (V, 2S, 2) each."""
+    joints = np.asarray(term.joints)
+    return jax.vmap(lambda p, w: edge_points(settings, p[joints], w))(uv, widths)
+
+
 def _sample(
     settings: Settings,
     terms: tuple[Term, ...],
@@ -253,12 +265,7 @@ def _sample(
     """The view of each region (T*V,) and its samples (T*V, S), padded to one count.
     Regions are ordered term-major: region t*V + v is term t in view v."""
     num_views = uv.shape[0]
-    per_term = [
-        jax.vmap(
-            lambda p, w, t=t: REGIONS[t.region](settings, p[np.asarray(t.joints)], w, density)
-        )(uv, widths[:, i])
-        for i, t in enumerate(terms)
-    ]
+    per_term = [_region_points(settings, t, uv, widths[:, i], density) for i, t in enumerate(terms)]
     most = max(pts[0].shape[-1] for pts in per_term)
     xs, ys, ws = [], [], []
     for px, py, pw in per_term:
@@ -659,15 +666,10 @@ def view_visibility(
             continue
         joints = np.asarray(t.joints)
         if t.region in EDGES:
-            inner, outer = jax.vmap(
-                lambda p, w, t=t: edge_points(settings, p[np.asarray(t.joints)], w)
-            )(uv, widths[:, i])
-            pts = jnp.concatenate([inner, outer], axis=1)
+            pts = jnp.concatenate(_edge_pairs(settings, t, uv, widths[:, i]), axis=1)
             xs, ys, ws = pts[..., 0], pts[..., 1], jnp.ones(pts.shape[:2], jnp.float32)
         else:
-            xs, ys, ws = jax.vmap(
-                lambda p, w, t=t: REGIONS[t.region](settings, p[np.asarray(t.joints)], w, 1)
-            )(uv, widths[:, i])
+            xs, ys, ws = _region_points(settings, t, uv, widths[:, i], 1)
         inside = appearance.in_view(sizes[:, None, :], xs, ys)
         share = jnp.sum(jnp.where(inside, ws, 0.0), -1) / jnp.maximum(jnp.sum(ws, -1), 1e-6)
         if t.region in ALONG_LIMB:

@@ -368,13 +368,6 @@ class ArmModel:
 
     def score(self, j, x, current, dynamics, obs) -> Scored:
         arm_joint, which, reach = self._factor(j)
-        if self.settings.view_weighting == "none":
-
-            def one(point):
-                pose = self._pose_for(arm_joint, point, current, dynamics, reach)
-                return self._scores(which, pose, obs, dynamics)
-
-            return self._fold(which, jax.vmap(one)(x))
 
         def per_view(point):
             pose = self._pose_for(arm_joint, point, current, dynamics, reach)
@@ -424,6 +417,14 @@ class ArmModel:
         centre = self.scene.shoulder if parent_estimate is None else parent_estimate
         return sphere_project(point, centre, self.scene.bones[arm_joint - 1])
 
+    def _soft_objective(self, j, at, current, dynamics, obs):
+        """What refinement and the MCMC moves climb: joint j's soft log-likelihood with the
+        views weighted at `at`, and the joint's (centre, radius) sphere (None: the root)."""
+        arm_joint, which, reach = self._factor(j)
+        weights = self.view_weights(which, self._pose_for(arm_joint, at, current, dynamics, reach))
+        ll = self.soft_log_likelihood(j, current, dynamics, obs, weights)
+        return ll, self._sphere(arm_joint, current)
+
     def refine(self, j, estimate, current, dynamics, obs):
         """Gradient refinement (`refine_steps` > 0): normalised gradient ascent (optax) on
         the joint's soft-histogram log-likelihood from its estimate, back on the bone-length
@@ -432,12 +433,8 @@ class ArmModel:
         s = self.settings
         if s.refine_steps == 0:
             return estimate
-        arm_joint, which, reach = self._factor(j)
-        sphere = self._sphere(arm_joint, current)
-        pose = self._pose_for(arm_joint, estimate, current, dynamics, reach)
-        loss = _negated(
-            self.soft_log_likelihood(j, current, dynamics, obs, self.view_weights(which, pose))
-        )
+        ll, sphere = self._soft_objective(j, estimate, current, dynamics, obs)
+        loss = _negated(ll)
         optimiser = optax.chain(
             optax.stateless(_unit_length),
             optax.sgd(optax.exponential_decay(s.refine_rate, 1, s.refine_decay)),
@@ -468,10 +465,7 @@ class ArmModel:
         sphere's curvature over a step of a few mm is neglected). Returns the particles and
         the mean acceptance rate."""
         s = self.settings
-        arm_joint, which, reach = self._factor(j)
-        sphere = self._sphere(arm_joint, current)
-        pose = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, dynamics, reach)
-        ll = self.soft_log_likelihood(j, current, dynamics, obs, self.view_weights(which, pose))
+        ll, sphere = self._soft_objective(j, jnp.mean(x, axis=0), current, dynamics, obs)
         scale = spread * self.noise_tril(j, dynamics)
         if sphere is not None:
             centre, radius = sphere
