@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -97,14 +96,9 @@ def equal_time() -> dict[str, tuple[int, hjm.Settings]]:
 
 
 def run(paths, settings, seed=0, particles=200):
-    rows, times = [], []
-    for i, path in enumerate(paths):
-        seq = hjm.load_sequence(path)
-        t0 = time.perf_counter()
-        track = hjm.track(seq, particles=particles, seed=seed, settings=settings)
-        dt = time.perf_counter() - t0
-        if i > 0:  # the first call compiles
-            times.append(1000.0 * dt / seq.num_frames)
+    timed = suite.track_all(paths, settings, particles=particles, seed=seed)
+    rows = []
+    for path, seq, track in timed.runs:
         e, h = suite.errors(track.joints, seq), suite.errors(suite.hold(seq), seq)
         rows.append(
             {
@@ -117,7 +111,7 @@ def run(paths, settings, seed=0, particles=200):
                 "axes": e["axes"],
             }
         )
-    return rows, float(np.median(times)) if times else float("nan")
+    return rows, timed.ms_per_frame
 
 
 def summary(rows) -> dict:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -59,23 +58,16 @@ def shoulder_in_plane(joints: np.ndarray, seq, last: int = 10) -> float:
 
 
 def run(paths, particles, settings, seed=0):
-    rows, times, first = [], [], float("nan")
-    for i, path in enumerate(paths):
-        seq = hjm.load_sequence(path)
-        t0 = time.perf_counter()
-        track = hjm.track(seq, particles=particles, seed=seed, settings=settings)
-        dt = time.perf_counter() - t0
-        if i == 0:
-            first = dt
-        else:
-            times.append(1000.0 * dt / seq.num_frames)
+    timed = suite.track_all(paths, settings, particles, seed)
+    rows = []
+    for path, seq, track in timed.runs:
         e, h = suite.errors(track.joints, seq), suite.errors(suite.hold(seq), seq)
         row = {"sequence": path.name, "px": e["px"], "mm": e["mm"], "hold_mm": h["mm"]}
         if suite.motion_of(path) in WALKS:
             row["shoulder_plane"] = shoulder_in_plane(track.joints, seq)
             row["hold_shoulder_plane"] = shoulder_in_plane(suite.hold(seq), seq)
         rows.append(row)
-    return rows, float(np.median(times)) if times else float("nan"), first
+    return rows, timed.ms_per_frame, timed.first_call_s
 
 
 def summary(rows) -> dict:

@@ -13,6 +13,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -99,6 +100,32 @@ def errors(joints: np.ndarray, seq) -> dict:
 def hold(seq) -> np.ndarray:
     """The do-nothing track: the initial pose held."""
     return np.broadcast_to(seq.truth[:1], seq.truth.shape).copy()
+
+
+class Timed(NamedTuple):
+    """Tracks of a list of sequences and what they cost."""
+
+    runs: list  # (path, sequence, track) per sequence
+    ms_per_frame: float  # median over the sequences after the first (which compiles)
+    first_call_s: float  # the first sequence's whole call, compilation included
+
+
+def track_all(paths, settings, particles=200, seed=0, prepare=None) -> Timed:
+    """Track every sequence of `paths` (each through `prepare` if given), timing each call."""
+    runs, times, first = [], [], float("nan")
+    for i, path in enumerate(paths):
+        seq = hjm.load_sequence(path)
+        if prepare is not None:
+            seq = prepare(seq)
+        t0 = time.perf_counter()
+        track = hjm.track(seq, particles=particles, seed=seed, settings=settings)
+        dt = time.perf_counter() - t0
+        if i == 0:
+            first = dt
+        else:
+            times.append(1000.0 * dt / seq.num_frames)
+        runs.append((path, seq, track))
+    return Timed(runs, float(np.median(times)) if times else float("nan"), first)
 
 
 def motion_of(path: Path) -> str:

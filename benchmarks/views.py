@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -54,19 +53,14 @@ def first_views(seq: hjm.Sequence, count: int) -> hjm.Sequence:
 
 
 def run(paths, settings, count, particles=200, seed=0):
-    rows, times, compile_s = [], [], float("nan")
-    for i, path in enumerate(paths):
-        seq = first_views(hjm.load_sequence(path), count)
-        t0 = time.perf_counter()
-        track = hjm.track(seq, particles=particles, seed=seed, settings=settings)
-        dt = time.perf_counter() - t0
-        if i == 0:
-            compile_s = dt
-        else:
-            times.append(1000.0 * dt / seq.num_frames)
+    timed = suite.track_all(
+        paths, settings, particles, seed, prepare=lambda seq: first_views(seq, count)
+    )
+    rows = []
+    for path, seq, track in timed.runs:
         e = suite.errors(track.joints, seq)
         rows.append({"sequence": path.name, "px": e["px"], "mm": e["mm"]})
-    return rows, float(np.median(times)) if times else float("nan"), compile_s
+    return rows, timed.ms_per_frame, timed.first_call_s
 
 
 def summary(rows) -> dict:
