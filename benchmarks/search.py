@@ -1,19 +1,23 @@
-"""The search on fast motion: annealed layers x the proposal's shape x image-driven proposals,
-in one view and three, on fast-motion families rendered under realistic conditions.
+"""The search on fast motion: the proposal's shape x image-driven proposals x annealed
+layers x the template that follows a travelling body, in one view and three, on fast-motion
+families rendered under realistic conditions.
 
     python benchmarks/search.py                       # 1 and 3 views, 2 seeds per family
-    python benchmarks/search.py --views 3 --only "default,motion proposal"
+    python benchmarks/search.py --views 1 --seeds 3 --tracker-seeds 0,1,2 \
+        --only "default,without template drift"
     python benchmarks/search.py --json out.json
 
 Families (60 Hz, 180 frames, `suite.py`'s realistic renders: a small subject 3-5 m away in
 plain clothing over a real photograph, skew and distortion, an occluder every other seed):
 `jab` (the wrist 100-150 mm between frames at its fastest), `throw`, `walk` (across the view,
-the shoulder travels 1.2-1.6 m) and `approach` (the same towards the camera). Reported per
-configuration: shoulder, elbow and wrist mean 3D error (mm) and elbow/wrist image error in
-view 0 (px) averaged over the sequences, the worst sequence's image error, the walking
-shoulder's error in the first camera's image plane over the last 10 frames (mm, after the
-whole walk), the do-nothing track (the initial pose held) beside them, ms/frame (median over
-sequences, compilation excluded) and the first call (s).
+the shoulder travels 1.2-1.6 m) and `approach` (the same towards the camera). Each sequence
+runs once per tracker seed (rows pooled: one-view runs fail or not by chance, so a single
+seed can mislead). Reported per configuration: shoulder, elbow and wrist mean 3D error (mm)
+and elbow/wrist image error in view 0 (px) averaged over the runs, the worst run's image
+error, the walking shoulder's error in the first camera's image plane over the last 10
+frames (mm, after the whole walk; mean and worst over the walks), the do-nothing track (the
+initial pose held) beside them, ms/frame (median, compilation excluded) and the first call
+(s).
 """
 
 from __future__ import annotations
@@ -32,21 +36,21 @@ WALKS = ("walk", "approach")
 
 
 def configurations() -> dict[str, tuple[int, hjm.Settings]]:
-    """name -> (N per joint, settings): the defaults, each search option alone and together,
-    and layers traded for particles at about equal time."""
+    """name -> (N per joint, settings): the defaults, each search option changed alone, and
+    layers traded for particles at about equal time."""
     d = hjm.Settings()
-    fixed = d._replace(proposal="fixed")
-    motion = d._replace(proposal="motion")
     return {
         "default": (200, d),
-        "fixed proposal": (200, fixed),
-        "motion proposal": (200, motion),
-        "fixed without image proposals": (200, fixed._replace(image_fraction=0.0)),
-        "motion without image proposals": (200, motion._replace(image_fraction=0.0)),
-        "fixed + 2 layers": (200, fixed._replace(layers=2)),
-        "motion + 2 layers": (200, motion._replace(layers=2)),
-        "motion + image fraction 0.5": (200, motion._replace(image_fraction=0.5)),
-        "motion + 2 layers at N=100 (equal time)": (100, motion._replace(layers=2)),
+        "without template drift": (200, d._replace(template_drift=0.0)),
+        "fixed proposal": (200, d._replace(proposal="fixed")),
+        "fixed proposal + image proposals 0.25 (an earlier default)": (
+            200,
+            d._replace(proposal="fixed", image_fraction=0.25, template_drift=0.0),
+        ),
+        "image proposals 0.25": (200, d._replace(image_fraction=0.25)),
+        "image proposals 0.5": (200, d._replace(image_fraction=0.5)),
+        "2 layers": (200, d._replace(layers=2)),
+        "2 layers at N=100 (equal time)": (100, d._replace(layers=2)),
     }
 
 
@@ -57,8 +61,18 @@ def shoulder_in_plane(joints: np.ndarray, seq, last: int = 10) -> float:
     return float(np.linalg.norm(d[:, :2], axis=-1).mean())
 
 
-def run(paths, particles, settings, seed=0):
-    timed = suite.track_all(paths, settings, particles, seed)
+def run(paths, particles, settings, seeds=(0,)):
+    """Rows over every sequence x tracker seed, the median ms/frame and the first call."""
+    rows, ms, first = [], [], []
+    for seed in seeds:
+        timed = suite.track_all(paths, settings, particles, seed)
+        rows += _rows(timed)
+        ms.append(timed.ms_per_frame)
+        first.append(timed.first_call_s)
+    return rows, float(np.median(ms)), first[0]
+
+
+def _rows(timed):
     rows = []
     for path, seq, track in timed.runs:
         e, h = suite.errors(track.joints, seq), suite.errors(suite.hold(seq), seq)
@@ -67,7 +81,7 @@ def run(paths, particles, settings, seed=0):
             row["shoulder_plane"] = shoulder_in_plane(track.joints, seq)
             row["hold_shoulder_plane"] = shoulder_in_plane(suite.hold(seq), seq)
         rows.append(row)
-    return rows, timed.ms_per_frame, timed.first_call_s
+    return rows
 
 
 def summary(rows) -> dict:
@@ -85,6 +99,7 @@ def summary(rows) -> dict:
         "over_10px": int(np.sum(px.max(1) > 10)),
         "within_25mm": int(np.sum(mm[:, 1:].max(1) <= 25)),
         "walk_shoulder_plane": max(walks) if walks else float("nan"),
+        "mean_walk_shoulder_plane": float(np.mean(walks)) if walks else float("nan"),
         "hold_walk_shoulder_plane": max(hold_walks) if hold_walks else float("nan"),
         "n": len(rows),
     }
@@ -96,6 +111,9 @@ def main(argv=None) -> None:
     p.add_argument("--views", default="1,3", help="view counts, comma-separated")
     p.add_argument("--seeds", type=int, default=2, help="seeds per family")
     p.add_argument("--frames", type=int, default=180)
+    p.add_argument(
+        "--tracker-seeds", default="0", help="filter seeds, comma-separated (rows pooled)"
+    )
     p.add_argument("--only", help="comma-separated configuration names")
     p.add_argument("--json")
     args = p.parse_args(argv)
@@ -105,7 +123,7 @@ def main(argv=None) -> None:
     results = {}
     print(
         "\n| views | configuration | shoulder / elbow / wrist mm | elbow px | wrist px "
-        "| worst px | seqs > 10 px | seqs <= 25 mm | walking shoulder, image plane mm "
+        "| worst px | runs > 10 px | runs <= 25 mm | walking shoulder, image plane mm (mean, worst) "
         "| ms/frame | first call s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -120,20 +138,22 @@ def main(argv=None) -> None:
         )
         shown_hold = False
         for name, (particles, settings) in configs.items():
-            rows, ms, first = run(paths, particles, settings)
+            seeds = tuple(int(t) for t in args.tracker_seeds.split(","))
+            rows, ms, first = run(paths, particles, settings, seeds)
             s = summary(rows)
             results[f"{views} views, {name}"] = {"summary": s, "ms_per_frame": ms, "rows": rows}
             if not shown_hold:
                 shown_hold = True
                 print(
                     f"| {views} | do nothing | {' / '.join(f'{v:.0f}' for v in s['hold_mm'])} "
-                    f"| | | | | | {s['hold_walk_shoulder_plane']:.0f} | | |"
+                    f"| | | | | | worst {s['hold_walk_shoulder_plane']:.0f} | | |"
                 )
             print(
                 f"| {views} | {name} | {' / '.join(f'{v:.0f}' for v in s['mm'])} "
                 f"| {s['elbow_px']:.1f} | {s['wrist_px']:.1f} | {s['worst_px']:.1f} "
                 f"| {s['over_10px']}/{s['n']} | {s['within_25mm']}/{s['n']} "
-                f"| {s['walk_shoulder_plane']:.0f} | {ms:.2f} | {first:.1f} |",
+                f"| {s['mean_walk_shoulder_plane']:.0f}, {s['walk_shoulder_plane']:.0f} "
+                f"| {ms:.2f} | {first:.1f} |",
                 flush=True,
             )
     if args.json:

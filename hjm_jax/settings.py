@@ -251,6 +251,13 @@ class Settings(NamedTuple):
     # frame where they still match (similarity >= drift_gate) and nothing is lost; 0: off.
     drift: float = 0.02
     drift_gate: float = 0.7
+    # Templates that follow a travelling body: seen from an angle that changes as the body
+    # crosses the view, the torso behind the shoulder slides against it by parallax, so a
+    # frame-0 template holds the shoulder back. The template's colours at the estimate are
+    # blended in at `template_drift` per template side the shoulder travels (a standing
+    # body keeps frame 0's), where it still matches (similarity >= `template_gate`).
+    template_drift: float = 2.5
+    template_gate: float = 0.3
     edge_offset: float = 0.25  # region "edges": contrast measured this many widths either side
     # The background model (for terms against `BACKGROUND`): frame 0, refreshed every
     # `background_every` frames wherever the estimated arm is more than `background_margin`
@@ -383,6 +390,8 @@ class Settings(NamedTuple):
             raise InputError("settings.image_grid must be at least 2, image_sharpness >= 0")
         if not 0 <= self.drift < 1 or not 0 <= self.drift_gate <= 1:
             raise InputError("settings.drift must be in [0, 1), drift_gate in [0, 1]")
+        if not self.template_drift >= 0 or not 0 <= self.template_gate <= 1:
+            raise InputError("settings.template_drift must be >= 0, template_gate in [0, 1]")
         if self.layers < 1:
             raise InputError("settings.layers: must be at least 1")
         if not 0 < self.layer_shrink <= 1 or not 0 < self.layer_ess < 1:

@@ -237,3 +237,48 @@ def test_appearance_drift_blends_references_only_where_they_still_match(frames_a
         want = 0.75 * state.references + 0.25 * now if moves else state.references
         np.testing.assert_allclose(np.asarray(new), np.asarray(want), atol=1e-6)
     assert not np.allclose(np.asarray(now), np.asarray(state.references))  # it can move
+
+
+def test_templates_follow_a_travelling_body_only(frames_and_pose):
+    """With template drift g the templates become t + r (now - t), r = min(1, g |v| / side)
+    with v the shoulder's predicted velocity and side the template's side in mm (frame-0
+    width x depth / focal length), where both frames see the sample, the template still
+    matches and nothing is lost; a body that stands still keeps frame 0's template."""
+    frames, cams, truth = frames_and_pose
+    obs = frames[2][None]
+    pose = jnp.asarray(truth[2], jnp.float32)
+    cases = [  # speed mm/frame, gate, lost, expected rate (None: from the formula)
+        (0.0, 0.0, False, 0.0),
+        (12.0, 0.0, False, None),
+        (1e4, 0.0, False, 1.0),
+        (12.0, 1.0, False, 0.0),
+        (12.0, 0.0, True, 0.0),
+    ]
+    for speed, gate, lost, rate in cases:
+        settings = hjm.Settings(template_drift=3.0, template_gate=gate).validate()
+        model = _model(settings, frames, cams, truth[0])
+        state = model.init_dynamics(pose)
+        velocity = state.velocity._replace(
+            mean=state.velocity.mean.at[0].set(jnp.array([speed, 0.0, 0.0], jnp.float32))
+        )
+        # `update_dynamics` refits the velocity; the drift reads the refitted one, so call
+        # the drift with a velocity given here.
+        new = jax.jit(model._drift_templates)(
+            state.templates, velocity, pose, jnp.array([lost, False, False]), obs
+        )
+        now = np.asarray(
+            jax.jit(likelihood.reference_templates, static_argnums=(0, 1))(
+                settings, model.table, obs, cams, pose, model.scene.geometry
+            )
+        )
+        old = np.asarray(state.templates)
+        if rate is None:
+            g = model.scene.geometry
+            side = 4.0 * float(g.widths[0, 0]) * float(g.depths0[0, 0]) / float(cams.K[0, 0, 0])
+            rate = min(1.0, 3.0 * speed / side)
+            assert 0.05 < rate < 1.0, rate  # the case exercises the formula, not the clip
+        seen = (now[..., 3] * old[..., 3])[..., None]
+        want = old.copy()
+        want[..., :3] = old[..., :3] + rate * seen * (now[..., :3] - old[..., :3])
+        np.testing.assert_allclose(np.asarray(new), want, atol=1e-4)
+    assert np.abs(now[..., :3] - old[..., :3]).max() > 10  # the template can move

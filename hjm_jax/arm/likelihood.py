@@ -395,6 +395,11 @@ def _template_colours(settings, frames, cameras, terms, pose, geometry):
     return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
 
 
+def template_kernel(settings: Settings) -> Float[Array, " samples"]:
+    """The template's sample weights (the square's kernel)."""
+    return appearance.square_points(jnp.zeros(2), side=1.0, n=settings.template_samples)[2]
+
+
 def template_similarity(
     settings: Settings,
     colours: Float[Array, "... samples 3"],
@@ -602,8 +607,7 @@ def view_scores(
         refs = jnp.swapaxes(
             template_references[:, np.asarray([table.reference_of[i] for i in templates])], 0, 1
         )
-        _, _, kernel = appearance.square_points(jnp.zeros(2), side=1.0, n=settings.template_samples)
-        sim = template_similarity(settings, colours, inside, refs, kernel)
+        sim = template_similarity(settings, colours, inside, refs, template_kernel(settings))
         out.update(zip(templates, sim, strict=True))
     if image:
         terms = tuple(table.terms[i] for i in image)

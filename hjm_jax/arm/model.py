@@ -120,6 +120,7 @@ class ArmState(NamedTuple):
     background: Frames
     age: Int[Array, ""]
     references: Float[Array, "views references cells"]
+    templates: Float[Array, "views references samples 4"]
 
 
 class ArmModel:
@@ -145,12 +146,15 @@ class ArmModel:
             self.scene.background,
             jnp.zeros((), jnp.int32),
             self.scene.references,
+            self.scene.templates,
         )
 
     def update_dynamics(self, state: ArmState, estimates, lost, obs) -> ArmState:
         velocity = self._update_velocity(state.velocity, estimates, lost)
         state = state._replace(
-            velocity=velocity, references=self._drift(state.references, estimates, lost, obs)
+            velocity=velocity,
+            references=self._drift(state.references, estimates, lost, obs),
+            templates=self._drift_templates(state.templates, velocity, estimates, lost, obs),
         )
         if not self.table.uses_background:
             return state
@@ -182,6 +186,42 @@ class ArmModel:
         ok = (sim >= s.drift_gate) & ~jnp.any(lost)
         blended = (1.0 - s.drift) * references + s.drift * now
         return jnp.where(ok[..., None], blended, references)
+
+    def _drift_templates(self, templates, velocity: VelocityState, estimates, lost, obs):
+        """Templates that follow a travelling body: a body crossing the view is seen from a
+        changing angle, so what surrounds the shoulder in the image (the torso behind it,
+        the background) slides against it by parallax, in proportion to the distance
+        travelled. Each template's colours at this frame's estimate are blended in at a
+        rate of `template_drift` per template side the shoulder travels (its predicted
+        speed, so a standing body's template stays frame 0's), where both frames see the
+        sample, the template still matches (similarity >= `template_gate`) and no joint
+        is lost. With one view only: several views pin the shoulder between them, and there
+        each view's parallax differs (measured: drift hurt there)."""
+        s = self.settings
+        one_view = self.scene.references.shape[0] == 1
+        if s.template_drift <= 0 or not self.chain.root_tracked or not one_view:
+            return templates
+        scene = self.scene
+        pose = self._arm_pose(estimates)
+        now = likelihood.reference_templates(
+            s, self.table, obs, scene.cameras, pose, scene.geometry
+        )
+        seen = now[..., 3] * templates[..., 3]
+        kernel = likelihood.template_kernel(s)
+        sim = likelihood.template_similarity(s, now[..., :3], now[..., 3], templates, kernel)
+        # The template's side in mm at the shoulder's frame-0 depth, in the first view.
+        side = (
+            s.template_scale
+            * scene.geometry.widths[0, 0]
+            * scene.geometry.depths0[0, 0]
+            / scene.cameras.K[0, 0, 0]
+        )
+        speed = jnp.linalg.norm(velocity.mean[0])
+        rate = jnp.minimum(1.0, s.template_drift * speed / jnp.maximum(side, 1.0))
+        ok = (sim >= s.template_gate) & ~jnp.any(lost)
+        step = jnp.where(ok[..., None, None], rate * seen[..., None], 0.0)
+        colours = templates[..., :3] + step * (now[..., :3] - templates[..., :3])
+        return jnp.concatenate([colours, templates[..., 3:]], axis=-1)
 
     def _update_velocity(self, dynamics: VelocityState, estimates, lost) -> VelocityState:
         s = self.settings
@@ -327,7 +367,7 @@ class ArmModel:
             kind,
             s.geometry,
             state.background,
-            s.templates,
+            state.templates,
         )
 
     def _fold(self, which, scores, view_weights=None) -> Scored:
