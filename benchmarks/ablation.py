@@ -60,8 +60,10 @@ def configurations() -> dict[str, hjm.Settings]:
     out["default"] = default
     out["-mode estimate"] = default._replace(estimator="mean")
     out["-measured width"] = default._replace(measure_width=False, limb_fill=1.0)
-    out["-width with depth"] = default._replace(width_with_depth=False)
-    out["-image proposals"] = default._replace(image_fraction=0.0)
+    out["-template drift"] = default._replace(template_drift=0.0)
+    out["-penalty gate"] = default._replace(penalty_gate=False)
+    out["default +width with depth"] = default._replace(width_with_depth=True)
+    out["default +image proposals"] = default._replace(image_fraction=0.25)
     for t in default.terms:
         out[f"-{t.name}"] = _without(default, t.name)
     out["-forearm in the elbow's factor"] = default._replace(
@@ -69,6 +71,7 @@ def configurations() -> dict[str, hjm.Settings]:
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
     for name in (
+        "forearm_beyond",
         "forearm_edges",
         "upper_arm_edges",
         "forearm_bands",

@@ -42,6 +42,7 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
     return {
         "default": (200, d),
         "without template drift": (200, d._replace(template_drift=0.0)),
+        "without the penalty gate": (200, d._replace(penalty_gate=False)),
         "fixed proposal": (200, d._replace(proposal="fixed")),
         "fixed proposal + image proposals 0.25 (an earlier default)": (
             200,

@@ -275,6 +275,11 @@ class Settings(NamedTuple):
     # Likelihood: log p(z | x) = -likelihood_scale * (sum over similarity terms and views of
     # weight * (1 - similarity) + sum over penalty terms and views of weight * penalty).
     terms: tuple[Term, ...] = DEFAULT_TERMS
+    # A penalty against an image reference counts in each view as far as it does not already
+    # fire at frame 0's given pose (`arm.model.penalty_gates`): "beyond the wrist is not the
+    # forearm" is false of a bare forearm, whose hand looks like it, and held the wrist half
+    # a hand too far out (measured: three views, wrist 33 -> 24 mm).
+    penalty_gate: bool = True
     likelihood_scale: float = 20.0  # traced
     # Annealed layers per joint and frame (the HJM filter; 1 is the seed's single layer):
     # re-weight by a softened likelihood (ESS kept at `layer_ess` N), resample, perturb with

@@ -282,3 +282,75 @@ def test_templates_follow_a_travelling_body_only(frames_and_pose):
         want[..., :3] = old[..., :3] + rate * seen * (now[..., :3] - old[..., :3])
         np.testing.assert_allclose(np.asarray(new), want, atol=1e-4)
     assert np.abs(now[..., :3] - old[..., :3]).max() > 10  # the template can move
+
+
+@pytest.fixture(scope="module")
+def realistic(tmp_path_factory):
+    """Three frames of a realistic render (plain clothing, a photograph behind, 3-5 m away)
+    whose hand looks partly like its forearm (measured gate 0.75)."""
+    from hjm_jax.scenes.motions import built_in
+    from hjm_jax.scenes.synth import synthesise
+
+    out = tmp_path_factory.mktemp("realistic") / "jab"
+    synthesise(
+        built_in("jab", 3, 60.0, 0),
+        out,
+        views=1,
+        seed=1000,
+        background="photo",
+        distance=(3000.0, 5000.0),
+        clothing="plain",
+    )
+    seq = hjm.load_sequence(out)
+    frames = np.stack([f[0] for f in seq.iter_frames()])
+    return appearance.pack_rgb(jnp.asarray(frames)), stack(seq.cameras), seq.truth
+
+
+def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic):
+    """The gate of a penalty against an image reference is 1 - its score at frame 0's pose
+    (clipped to [0, 1]), every other term's 1, and the wrist's log-likelihood is
+    -scale (sum_sim w (1 - s) + sum_pen w g s); without `penalty_gate` every gate is 1."""
+    frames, cams, truth = realistic
+    frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
+    settings = hjm.Settings(view_weighting="none").validate()
+    model = _model(settings, frames, cams, truth[0])
+    table = model.table
+    beyond = [t.name for t in table.terms].index("forearm_beyond")
+    refs = model.scene.references
+    # The penalty's own score at the given pose, from frame 0's regions.
+    region = likelihood.REGIONS["beyond"]
+    uv, _ = likelihood.project_pose(cams, pose0)
+    width = model.scene.geometry.widths[0, 1]
+    xs, ys, ws = region(settings, uv[0, np.asarray(table.terms[beyond].joints)], width)
+    hist = appearance.region_histograms(
+        frame0,
+        likelihood.view_sizes(cams),
+        jnp.zeros(1, jnp.int32),
+        xs[None],
+        ys[None],
+        ws[None],
+        bins=settings.bins,
+        interpolation=settings.interpolation,
+    )
+    fired = float(appearance.bhattacharyya(hist[0], refs[0, table.reference_of[beyond]]))
+    gates = np.asarray(model.scene.gates)
+    want = np.ones_like(gates)
+    want[0, beyond] = np.clip(1.0 - fired, 0.0, 1.0)
+    np.testing.assert_allclose(gates, want, atol=1e-5)
+    assert 0.0 < want[0, beyond] < 1.0  # the case is not at a clip
+    ungated = _model(settings._replace(penalty_gate=False), frames, cams, truth[0])
+    np.testing.assert_array_equal(np.asarray(ungated.scene.gates), np.ones_like(gates))
+
+    obs = frames[2][None]
+    current = jnp.asarray(truth[2], jnp.float32)
+    dyn = model.init_dynamics(current)
+    wrist = current[WRIST][None]
+    got = float(jax.jit(model.score, static_argnums=0)(2, wrist, current, dyn, obs)[0][0])
+    which = table.of_factor(WRIST)
+    per = jax.jit(model._view_scores, static_argnums=0)(which, current, obs, dyn)[:, 0]
+    cost = 0.0
+    for k, i in enumerate(which):
+        t = table.terms[i]
+        s = float(per[k])
+        cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)
+    assert got == pytest.approx(-settings.likelihood_scale * cost, rel=1e-4, abs=1e-3)

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
@@ -40,6 +41,8 @@ class Scene(NamedTuple):
         geometry: the limbs' apparent widths and depths at frame 0, which size the regions.
         background: frame 0, where the background model starts (only when a term uses it).
         view_weights: (V,) each view's weight in the likelihood.
+        gates: (V, T) a weight per view and term of the table: 1, but for a penalty against
+            an image reference 1 - its score at frame 0's given pose (`penalty_gate`).
         likelihood_scale: the likelihood's inverse temperature (`Settings.likelihood_scale`).
         lost_similarity: a joint is lost below this best similarity.
     """
@@ -53,6 +56,7 @@ class Scene(NamedTuple):
     geometry: likelihood.Geometry
     background: Frames  # frame 0, the background model's start ((V, 1, 1) when unused)
     view_weights: Float[Array, " views"]
+    gates: Float[Array, "views terms"]
     likelihood_scale: Float[Array, ""]
     lost_similarity: Float[Array, ""]
 
@@ -75,25 +79,65 @@ def make_scene(
     else:
         widths = jnp.full((cameras.R.shape[0], 2), settings.arm_height, jnp.float32)
     geometry = likelihood.Geometry(widths, likelihood.depths(cameras, pose))
+    references = likelihood.reference_histograms(settings, table, frame0, cameras, pose, geometry)
+    templates = likelihood.reference_templates(settings, table, frame0, cameras, pose, geometry)
+    background = (
+        likelihood.initial_background(settings, frame0, cameras, pose, geometry)
+        if table.uses_background
+        else jnp.zeros_like(frame0[:, :1, :1])
+    )
     return Scene(
         cameras=cameras,
-        references=likelihood.reference_histograms(
-            settings, table, frame0, cameras, pose, geometry
-        ),
-        templates=likelihood.reference_templates(settings, table, frame0, cameras, pose, geometry),
+        references=references,
+        templates=templates,
         bones=bones,
         shoulder=pose[0],
         root_scale=root_scale_tril(settings, cameras.R[0]),
         geometry=geometry,
-        background=(
-            likelihood.initial_background(settings, frame0, cameras, pose, geometry)
-            if table.uses_background
-            else jnp.zeros_like(frame0[:, :1, :1])
-        ),
+        background=background,
         view_weights=view_weights,
+        gates=penalty_gates(
+            settings, table, frame0, cameras, references, pose, geometry, background, templates
+        ),
         likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
         lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
     )
+
+
+def penalty_gates(
+    settings, table, frame0, cameras, references, pose, geometry, background, templates
+) -> Float[Array, "views terms"]:
+    """(V, T): 1 for every term but a penalty against an image reference, which gets 1 - its
+    score at frame 0's given pose in that view. A penalty is a claim about this subject
+    ("beyond the wrist is not the forearm"); where it already fires at the true pose (a
+    hand as bare as the forearm) it would hold the truth back, and counts only as far as it
+    does not."""
+    num_views, num_terms = cameras.R.shape[0], len(table.terms)
+    gated = [
+        i
+        for i, t in enumerate(table.terms)
+        if settings.penalty_gate
+        and t.kind == "penalty"
+        and t.region in likelihood.HISTOGRAM_REGIONS
+        and table.reference_of[i] >= 0
+    ]
+    gates = jnp.ones((num_views, num_terms), jnp.float32)
+    if not gated:
+        return gates
+    scores = likelihood.view_scores(
+        settings,
+        table,
+        tuple(gated),
+        frame0,
+        cameras,
+        references,
+        pose,
+        None,
+        geometry,
+        background,
+        templates,
+    )
+    return gates.at[:, np.asarray(gated)].set(jnp.clip(1.0 - scores, 0.0, 1.0).T)
 
 
 def root_scale_tril(
@@ -351,7 +395,12 @@ class ArmModel:
         """(T,) per-term scores of one arm pose, the views summed by the sequence's weights."""
         terms = tuple(self.table.terms[i] for i in which)
         per_view = self._view_scores(which, pose, obs, state, kind)
-        return likelihood.reduce_views(terms, per_view, self.scene.view_weights)
+        return likelihood.reduce_views(terms, per_view, self._gated(which, self.scene.view_weights))
+
+    def _gated(self, which, weights):
+        """(T, V) weights of the terms `which`, from (V,) or (T, V) ones, times their gates."""
+        gates = self.scene.gates[:, np.asarray(which)].T
+        return jnp.broadcast_to(weights, gates.shape) * gates
 
     def _view_scores(self, which, pose, obs, state: ArmState, kind=None):
         """(T, V) per-term, per-view scores of one arm pose."""
@@ -397,14 +446,14 @@ class ArmModel:
         how much each view tells the particles apart."""
         s, scene = self.settings, self.scene
         if s.view_weighting == "none":
-            return jnp.broadcast_to(scene.view_weights, (len(which), scene.view_weights.shape[0]))
+            return self._gated(which, scene.view_weights)
         terms = tuple(self.table.terms[i] for i in which)
         seen = likelihood.view_visibility(
             s, terms, scene.cameras, pose, scene.geometry, scene.bones
         )
         if s.view_weighting == "discrimination" and per_view is not None:
             seen = seen * likelihood.discrimination(per_view)
-        return likelihood.share_views(scene.view_weights, seen)
+        return self._gated(which, likelihood.share_views(scene.view_weights, seen))
 
     def score(self, j, x, current, dynamics, obs) -> Scored:
         arm_joint, which, reach = self._factor(j)
