@@ -70,7 +70,7 @@ def _one_term(model, term, pose, obs, frame0, pose0):
 
 @pytest.mark.parametrize("root", ["tracked", "fixed"])
 def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
-    """Each factor's log-likelihood is -scale (sum_sim w (1 - s) + sum_pen w s) over exactly
+    """Each factor's log-likelihood is -scale (sum_sim w (1 - s) + sum_pen w g s) over exactly
     the terms listing its joint, each term scored on its own (the reference); the chain's is
     the same over every term with a tracked factor."""
     frames, cams, truth = frames_and_pose
@@ -96,8 +96,11 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
             pose[0] = truth[0][0]
         pose = jnp.asarray(pose, jnp.float32)
         scores = {t.name: _one_term(model, t, pose, obs, frame0, pose0) for t in active}
+        # A penalty counts as far as its gate says (tested on its own below).
+        gates = {t.name: float(model.scene.gates[0, i]) for i, t in enumerate(active)}
         want = -20.0 * sum(
-            t.weight * ((1 - scores[t.name]) if t.kind == "similarity" else scores[t.name])
+            t.weight
+            * ((1 - scores[t.name]) if t.kind == "similarity" else gates[t.name] * scores[t.name])
             for t in active
         )
         assert float(chain_scored.log_likelihood[p]) == pytest.approx(want, abs=1e-4)

@@ -57,7 +57,11 @@ def test_view_scores_are_each_views_own_scores_weighted(three_views):
         got = np.asarray(
             jax.jit(lambda p, one=one, d=one_dyn, obs=obs: one._scores(which, p, obs, d))(pose)
         )
-        np.testing.assert_allclose(per_view[:, v], got, atol=1e-5)
+        # Each view's penalty gates are its own; a one-view scene's scores carry them.
+        gates = np.asarray(one.scene.gates[0])
+        np.testing.assert_allclose(np.asarray(model.scene.gates[v]), gates, atol=1e-6)
+        prior = np.array([t.region == "flexion" for t in model.table.terms])
+        np.testing.assert_allclose(np.where(prior, 1.0, gates) * per_view[:, v], got, atol=1e-5)
     terms = model.table.terms
     reduced = np.asarray(likelihood.reduce_views(terms, jnp.asarray(per_view), weights))
     for i, t in enumerate(terms):
