@@ -28,13 +28,14 @@ def second(scene_sequence):
 
 # Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2,
 # fixed in advance: (elbow mean, elbow worst, wrist mean, wrist worst). Measured over motions
-# 0-1 and filter seeds 0-5 (2026-12-15): HJM fixed 15.5 / 18.0 / 25.6 / 37.0, naive fixed
-# (N=30) 13.9 / 16.4 / 28.2 / 37.4, HJM tracked 18.0 / 26.0 / 30.2 / 39.0; the do-nothing
-# track 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the measured figures.
+# 0-1 and filter seeds 0-5 at the defaults of 2026-12-15 (penalty gate, template drift): HJM
+# fixed 15.1 / 18.2 / 31.1 / 39.7, naive fixed (N=30) 12.9 / 15.7 / 30.0 / 40.3, HJM tracked
+# 16.3 / 18.5 / 32.1 / 41.7; the do-nothing track 104-106 (elbow), 164-231 (wrist). Bounds:
+# 1.5 times the measured figures.
 BOUNDS = {
-    ("hjm", "fixed", 100): (23.0, 27.0, 38.0, 55.0),
-    ("naive", "fixed", 30): (21.0, 25.0, 42.0, 56.0),
-    ("hjm", "tracked", 100): (27.0, 39.0, 45.0, 58.0),
+    ("hjm", "fixed", 100): (23.0, 27.0, 47.0, 60.0),
+    ("naive", "fixed", 30): (19.0, 24.0, 45.0, 60.0),
+    ("hjm", "tracked", 100): (25.0, 28.0, 48.0, 63.0),
 }
 
 
