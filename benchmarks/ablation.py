@@ -71,7 +71,6 @@ def configurations() -> dict[str, hjm.Settings]:
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
     for name in (
-        "forearm_beyond",
         "forearm_edges",
         "upper_arm_edges",
         "forearm_bands",
