@@ -277,7 +277,8 @@ def test_templates_follow_a_travelling_body_only(frames_and_pose):
         old = np.asarray(state.templates)
         if rate is None:
             g = model.scene.geometry
-            side = 4.0 * float(g.widths[0, 0]) * float(g.depths0[0, 0]) / float(cams.K[0, 0, 0])
+            side = settings.template_scale * float(g.widths[0, 0]) * float(g.depths0[0, 0])
+            side = side / float(cams.K[0, 0, 0])
             rate = min(1.0, 3.0 * speed / side)
             assert 0.05 < rate < 1.0, rate  # the case exercises the formula, not the clip
         seen = (now[..., 3] * old[..., 3])[..., None]

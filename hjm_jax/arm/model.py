@@ -179,8 +179,9 @@ class ArmModel:
         self.lost_similarity = scene.lost_similarity
         self.table = likelihood.term_table(settings, chain)
         self.step_tril = jnp.diag(jnp.sqrt(jnp.asarray(settings.sigma, jnp.float32)))
-        num_views = scene.references.shape[0]
-        self.depth_gain = settings.depth_velocity_gain if num_views == 1 else 1.0
+        # One view sees little of depth: several settings act differently there.
+        self.one_view = scene.references.shape[0] == 1
+        self.depth_gain = settings.depth_velocity_gain if self.one_view else 1.0
 
     # Dynamics.
 
@@ -242,8 +243,7 @@ class ArmModel:
         is lost. With one view only: several views pin the shoulder between them, and there
         each view's parallax differs (measured: drift hurt there)."""
         s = self.settings
-        one_view = self.scene.references.shape[0] == 1
-        if s.template_drift <= 0 or not self.chain.root_tracked or not one_view:
+        if s.template_drift <= 0 or not self.chain.root_tracked or not self.one_view:
             return templates
         scene = self.scene
         pose = self._arm_pose(estimates)
@@ -313,7 +313,7 @@ class ArmModel:
         motion = s.motion_gain * dynamics.velocity.surprise[j] + s.motion_along**2 * (
             mean[:, None] * mean[None, :]
         )
-        if self.scene.references.shape[0] == 1:
+        if self.one_view:
             rotation = self.scene.cameras.R[0]
             shrink = jnp.asarray([1.0, 1.0, s.motion_depth], jnp.float32)
             in_camera = rotation @ motion @ rotation.T * shrink[:, None] * shrink[None, :]

@@ -63,9 +63,10 @@ def term_scores(
     """Each term's score (its similarity summed over views, or a penalty) at every frame of
     each named pose sequence (T, 3, 3) mm, with references from frame 0 and `seq.init`, as
     the filter computes them. The background model is refreshed as the filter refreshes it,
-    from the poses named `background_from` (the tracker's estimate). Scores are the terms'
-    own, before the view weights and penalty gates; the shoulder template is frame 0's
-    (with one view the filter's follows a travelling body: `Settings.template_drift`).
+    from the poses named `background_from` (the tracker's estimate). Views are summed by
+    the sequence's view weights, before the filter's visibility weighting and penalty gates;
+    the shoulder template is frame 0's (with one view the filter's follows a travelling
+    body: `Settings.template_drift`).
     Returns (term names, {name: (T, terms)})."""
     options = resolve(200, "hjm", root, 0, settings, views=seq.num_views)
     settings, chain = options.settings.static(), options.chain
