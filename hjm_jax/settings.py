@@ -102,12 +102,15 @@ TERMS = {
         Term("shoulder_template", "template", (SHOULDER,), factors=(SHOULDER,)),
         Term("elbow_disc", "disc", (ELBOW,), factors=(ELBOW,), weight=0.5),
         Term("hand_disc", "disc", (WRIST,), factors=(WRIST,), weight=0.5),
+        # Half the discs' weight: a hand as bare as the forearm makes the penalty fire at the
+        # true wrist too (gated by frame 0, `Settings.penalty_gate`, but not to nothing), and
+        # at 0.5 it outweighed the hand disc there (measured over weights 0-0.5: README).
         Term(
             "forearm_beyond",
             "beyond",
             (ELBOW, WRIST),
             factors=(WRIST,),
-            weight=0.5,
+            weight=0.25,
             kind="penalty",
             reference="forearm",
         ),

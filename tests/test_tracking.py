@@ -28,14 +28,14 @@ def second(scene_sequence):
 
 # Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2,
 # fixed in advance: (elbow mean, elbow worst, wrist mean, wrist worst). Measured over motions
-# 0-1 and filter seeds 0-5 at the defaults of 2026-12-15 (penalty gate, template drift): HJM
-# fixed 15.1 / 18.2 / 31.1 / 39.7, naive fixed (N=30) 12.9 / 15.7 / 30.0 / 40.3, HJM tracked
-# 16.3 / 18.5 / 32.1 / 41.7; the do-nothing track 104-106 (elbow), 164-231 (wrist). Bounds:
-# 1.5 times the measured figures.
+# 0-1 and filter seeds 0-5 at the defaults of 2026-12-15 (penalty gate, template drift, the
+# penalty beyond the wrist at 0.25): HJM fixed 13.4 / 16.2 / 31.1 / 40.9, naive fixed (N=30)
+# 12.7 / 14.7 / 31.3 / 38.9, HJM tracked 15.7 / 20.1 / 34.7 / 46.4; the do-nothing track
+# 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the measured figures.
 BOUNDS = {
-    ("hjm", "fixed", 100): (23.0, 27.0, 47.0, 60.0),
-    ("naive", "fixed", 30): (19.0, 24.0, 45.0, 60.0),
-    ("hjm", "tracked", 100): (25.0, 28.0, 48.0, 63.0),
+    ("hjm", "fixed", 100): (20.0, 24.0, 47.0, 61.0),
+    ("naive", "fixed", 30): (19.0, 22.0, 47.0, 58.0),
+    ("hjm", "tracked", 100): (24.0, 30.0, 52.0, 70.0),
 }
 
 
