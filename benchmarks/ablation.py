@@ -79,7 +79,8 @@ def configurations() -> dict[str, hjm.Settings]:
         "hand_background",
         "forearm_sides",
     ):
-        out[f"default +{name}"] = _with(default, name)
+        if name not in {t.name for t in default.terms}:
+            out[f"default +{name}"] = _with(default, name)
     out["-drift"] = default._replace(drift=0.0)
     out["default, drift 0.1"] = default._replace(drift=0.1)
     out["default +2 layers"] = default._replace(layers=2)

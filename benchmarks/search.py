@@ -43,6 +43,10 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "default": (200, d),
         "without template drift": (200, d._replace(template_drift=0.0)),
         "without the penalty gate": (200, d._replace(penalty_gate=False)),
+        "without the upper arm's edges": (
+            200,
+            d._replace(terms=tuple(t for t in d.terms if t.name != "upper_arm_edges")),
+        ),
         "fixed proposal": (200, d._replace(proposal="fixed")),
         "fixed proposal + image proposals 0.25 (an earlier default)": (
             200,

@@ -122,9 +122,16 @@ TERMS = {
             weight=5.0,
             kind="penalty",
         ),
+        # The colour contrast across the upper arm's long sides: where the sleeve lies over a
+        # torso of the same cloth its histogram cannot place the elbow, but its outline (the
+        # shading at its sides) still can. In the defaults: with three views the elbow's
+        # error fell from 21 to 18 mm on the tuning material and from 34 to 21 mm on
+        # sequences rendered after the choice; with one view the same within the spread.
+        Term("upper_arm_edges", "edges", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW), weight=0.5),
         # Measured and left out of the defaults (README: they did not pay on plain clothing
-        # over real photographs): bands beside the limbs against the limbs' references, and
-        # the background model's terms.
+        # over real photographs): the forearm's edges (the jabs' wrists worse), bands beside
+        # the limbs against the limbs' references, and the background model's terms.
+        Term("forearm_edges", "edges", (ELBOW, WRIST), factors=(WRIST,), weight=0.5),
         Term(
             "forearm_bands",
             "bands",
@@ -143,8 +150,6 @@ TERMS = {
             kind="penalty",
             reference="upper_arm",
         ),
-        Term("forearm_edges", "edges", (ELBOW, WRIST), factors=(WRIST,), weight=0.5),
-        Term("upper_arm_edges", "edges", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW), weight=0.5),
         Term(
             "forearm_background",
             "limb",
@@ -184,6 +189,7 @@ DEFAULT_TERMS = tuple(
         "hand_disc",
         "forearm_beyond",
         "flexion",
+        "upper_arm_edges",
     )
 )
 

@@ -144,7 +144,10 @@ def test_a_tracked_joint_without_a_term_is_refused():
     frames, cam, truth = rendered_sequence(3, seed=3)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
     no_patch = tuple(t for t in hjm.Settings().terms if t.name != "shoulder_template")
-    no_patch = tuple(t._replace(factors=(ELBOW,)) if t.name == "upper_arm" else t for t in no_patch)
+    no_patch = tuple(
+        t._replace(factors=tuple(f for f in t.factors if f != SHOULDER)) for t in no_patch
+    )
+    assert all(t.factors for t in no_patch)  # every term still scores some joint
     with pytest.raises(hjm.InputError, match="no term scores the shoulder"):
         hjm.track(seq, particles=5, settings=hjm.Settings(terms=no_patch))
     # With the shoulder fixed it needs no term of its own.
@@ -218,7 +221,9 @@ def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_po
     terms = {t.name: t for t in settings.terms}
     s_template = _one_term(model, terms["shoulder_template"], pose, obs, frame0, pose0)
     s_upper = _one_term(model, terms["upper_arm"], pose, obs, frame0, pose0)
-    want = -20.0 * ((1 - s_template) + (1 - s_upper))
+    edges = terms["upper_arm_edges"]  # the upper arm's outline, to the same carried elbow
+    s_edges = _one_term(model, edges, pose, obs, frame0, pose0)
+    want = -20.0 * ((1 - s_template) + (1 - s_upper) + edges.weight * (1 - s_edges))
     assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
 
 
