@@ -43,6 +43,8 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "default": (200, d),
         "without template drift": (200, d._replace(template_drift=0.0)),
         "without the penalty gate": (200, d._replace(penalty_gate=False)),
+        "without wide draws": (200, d._replace(wide_fraction=0.0)),
+        "wide draws 0.2": (200, d._replace(wide_fraction=0.2)),
         "without the upper arm's edges": (
             200,
             d._replace(terms=tuple(t for t in d.terms if t.name != "upper_arm_edges")),

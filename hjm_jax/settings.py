@@ -305,6 +305,14 @@ class Settings(NamedTuple):
     image_term: str = "hand_disc"
     image_grid: int = 16
     image_sharpness: float = 20.0
+    # Wide draws, with several views: the elbow's and the wrist's dynamics are a mixture, a
+    # share `wide_fraction` of the particles drawn `wide_sigma` mm per axis around the
+    # prediction (heavy tails: a punch from rest moves the wrist 50-130 mm in one frame,
+    # which no velocity model predicts), drawn from that prior itself, so with no weight
+    # correction. Not with one view, where wide draws find the arm's look-alikes and mirror
+    # images in depth (measured: README).
+    wide_fraction: float = 0.1
+    wide_sigma: float = 60.0
     # Views weighted by what they see, per term and frame (constant over a frame's particles,
     # so no hypothesis gains by hiding from a view): "visibility" scales a view by the share
     # of the term's region inside it at the predicted pose, times for a limb how much of its
@@ -356,6 +364,7 @@ class Settings(NamedTuple):
             limb_fill=1.0,
             estimator="mean",
             image_fraction=0.0,
+            wide_fraction=0.0,
             drift=0.0,
             view_weighting="none",
             proposal="fixed",
@@ -400,6 +409,8 @@ class Settings(NamedTuple):
             raise InputError("settings.width_edge: must be between 0 and 1")
         if not 0 <= self.image_fraction < 1:
             raise InputError("settings.image_fraction: must be in [0, 1)")
+        if not 0 <= self.wide_fraction < 1 or not self.wide_sigma > 0:
+            raise InputError("settings.wide_fraction must be in [0, 1), wide_sigma positive")
         if self.image_grid < 2 or not self.image_sharpness >= 0:
             raise InputError("settings.image_grid must be at least 2, image_sharpness >= 0")
         if not 0 <= self.drift < 1 or not 0 <= self.drift_gate <= 1:

@@ -122,3 +122,36 @@ def test_perturb_draws_the_covariance_it_claims():
     got = np.cov((drawn - POSE[0]).T)
     scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
     assert np.all(np.abs(got - want) < 0.05 * scale)
+
+
+@pytest.mark.parametrize("views", [1, 3])
+def test_wide_draws_are_a_share_of_the_prior_with_several_views_only(views):
+    """With several views each wrist particle is redrawn `wide_sigma` mm per axis around its
+    prediction with probability `wide_fraction`, back on its sphere, and the weights need no
+    correction. 20 000 draws: the share within 4 binomial std (0.012); the redrawn ones'
+    mean distance from the prediction that of a 2D Gaussian's radius, sigma sqrt(pi / 2),
+    within 5 % (its std over ~5 000 draws is 0.7 %; the sphere changes it by under 1 %, as
+    measured). With one view the draw is `perturb`'s, particle for particle."""
+    s = Settings(proposal="fixed", wide_fraction=0.25, wide_sigma=40.0)
+    model = _model(s, views)
+    dyn = _dynamics(model, np.zeros((3, 3, 3)), np.zeros((3, 3)))
+    n = 20_000
+    means = jnp.broadcast_to(jnp.asarray(POSE[2], jnp.float32), (n, 3))
+    parent = jnp.broadcast_to(jnp.asarray(POSE[1], jnp.float32), (n, 3))
+    key = jax.random.PRNGKey(4)
+    narrow = np.asarray(model.perturb(key, 2, means, parent, 1.0, dyn))
+    current = jnp.asarray(POSE, jnp.float32)
+    x, correction = model.propose(key, 2, means, parent, 1.0, current, dyn, None)
+    x = np.asarray(x)
+    np.testing.assert_array_equal(np.asarray(correction), 0.0)
+    moved = np.any(x != narrow, axis=1)
+    if views == 1:
+        assert not moved.any()
+        return
+    assert abs(moved.mean() - 0.25) < 4 * np.sqrt(0.25 * 0.75 / n)
+    bone = np.linalg.norm(POSE[2] - POSE[1])
+    np.testing.assert_allclose(np.linalg.norm(x[moved] - POSE[1], axis=1), bone, rtol=1e-4)
+    dist = np.linalg.norm(x[moved] - POSE[2], axis=1)
+    assert dist.mean() == pytest.approx(40.0 * np.sqrt(np.pi / 2), rel=0.05)
+    # The narrow draws stay narrow: eq. (8)'s 6.3 mm per axis.
+    assert np.linalg.norm(x[~moved] - POSE[2], axis=1).mean() < 15.0

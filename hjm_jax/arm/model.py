@@ -336,32 +336,56 @@ class ArmModel:
         return jax.vmap(sphere_project, in_axes=(0, 0, None))(x, parent_now, radius)
 
     def propose(self, key, j, means, parent_now, spread, current, dynamics, obs):
-        """The first layer's draw: `perturb` for most particles and, for the joint of
-        `image_term`, a share `image_fraction` drawn from the image (`seeding`), with every
-        particle's log(prior / proposal) under the mixture of the two."""
+        """The first layer's draw: `perturb` for most particles; with several views a share
+        `wide_fraction` of an arm joint's drawn `wide_sigma` mm per axis around the
+        prediction instead (the dynamics are that mixture, drawn from itself: no
+        correction); and, for the joint of `image_term`, a share `image_fraction` drawn
+        from the image (`seeding`), with every particle's log(prior / proposal) under the
+        mixture."""
         s = self.settings
         x = self.perturb(key, j, means, parent_now, spread, dynamics)
         zeros = jnp.zeros(x.shape[0], x.dtype)
-        image = self._image_term()
         arm_joint = self.chain.tracked[j]
+        if arm_joint == 0:
+            return x, zeros
+        if parent_now is None:
+            parent_now = jnp.broadcast_to(self.scene.shoulder, x.shape)
+        centre, radius = parent_now[0], self.scene.bones[arm_joint - 1]
+        wide = 0.0 if self.one_view else s.wide_fraction
+        if wide > 0:
+            x = self._wide_draws(key, x, means, parent_now, radius, wide)
+        image = self._image_term()
         num = int(round(s.image_fraction * x.shape[0]))
-        if image is None or arm_joint != max(image[1].joints) or num == 0 or arm_joint == 0:
+        if image is None or arm_joint != max(image[1].joints) or num == 0:
             return x, zeros
         index, term = image
         cam = jax.tree.map(lambda a: a[0], self.scene.cameras)
         reference = dynamics.references[0, self.table.reference_of[index]]
-        centre = parent_now[0] if parent_now is not None else self.scene.shoulder
-        radius = self.scene.bones[arm_joint - 1]
         win = seeding.window(s, cam, obs[0], reference, centre, radius)
         drawn = seeding.draw(jax.random.fold_in(key, 1), cam, win, centre, radius, num)
         usable = jnp.any(jnp.isfinite(win.log_prob))
         mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
         tril = spread * self.noise_tril(j, dynamics)
         log_p = seeding.log_dynamics_density(mixed, means, centre, radius, tril)
+        if wide > 0:
+            wide_tril = s.wide_sigma * jnp.eye(3, dtype=x.dtype)
+            log_w = seeding.log_dynamics_density(mixed, means, centre, radius, wide_tril)
+            log_p = jnp.logaddexp(jnp.log1p(-wide) + log_p, jnp.log(wide) + log_w)
         log_g = seeding.log_density(cam, win, centre, mixed)
         r = s.image_fraction
         log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
         return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)
+
+    def _wide_draws(self, key, x, means, parent_now, radius, share):
+        """Each particle, with probability `share`, drawn `wide_sigma` mm per axis around its
+        predicted mean instead, back on the bone-length sphere. The standard normal draw is
+        `perturb`'s own (same key), scaled: a particle is narrow or wide, never both, so
+        one draw serves either, and the program holds one generator fewer."""
+        z = jax.random.normal(key, x.shape, x.dtype)
+        far = means + self.settings.wide_sigma * z
+        far = jax.vmap(sphere_project, in_axes=(0, 0, None))(far, parent_now, radius)
+        pick = jax.random.uniform(jax.random.fold_in(key, 2), (x.shape[0],), x.dtype)
+        return jnp.where((pick < share)[:, None], far, x)
 
     def _image_term(self):
         """(index, term) in the table of `Settings.image_term`, None when it is not there."""
