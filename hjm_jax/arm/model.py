@@ -325,9 +325,17 @@ class ArmModel:
 
     def perturb(self, key: PRNGKeyArray, j, x, parent_now, spread, dynamics):
         """Eq. (8)'s noise, then eq. (9): back onto the bone-length sphere (not the root)."""
+        z = jax.random.normal(key, x.shape, x.dtype)
+        return self._moved(j, x, z, parent_now, spread, dynamics)
+
+    def _moved(self, j, x, z, parent_now, spread, dynamics):
+        """`perturb` given its standard normal draws `z`."""
+        x = x + z @ (spread * self.noise_tril(j, dynamics)).T
+        return self._onto_sphere(j, x, parent_now)
+
+    def _onto_sphere(self, j, x, parent_now):
+        """Eq. (9): points back onto joint j's bone-length sphere (a tracked root: as they are)."""
         arm_joint = self.chain.tracked[j]
-        tril = self.noise_tril(j, dynamics)
-        x = x + jax.random.normal(key, x.shape, x.dtype) @ (spread * tril).T
         if arm_joint == 0:
             return x
         if parent_now is None:
@@ -341,19 +349,20 @@ class ArmModel:
         prediction instead (the dynamics are that mixture, drawn from itself: no
         correction); and, for the joint of `image_term`, a share `image_fraction` drawn
         from the image (`seeding`), with every particle's log(prior / proposal) under the
-        mixture."""
+        mixture. A particle is narrow or wide, never both, so one standard normal draw
+        serves either."""
         s = self.settings
-        x = self.perturb(key, j, means, parent_now, spread, dynamics)
+        z = jax.random.normal(key, means.shape, means.dtype)
+        x = self._moved(j, means, z, parent_now, spread, dynamics)
         zeros = jnp.zeros(x.shape[0], x.dtype)
         arm_joint = self.chain.tracked[j]
         if arm_joint == 0:
             return x, zeros
-        if parent_now is None:
-            parent_now = jnp.broadcast_to(self.scene.shoulder, x.shape)
-        centre, radius = parent_now[0], self.scene.bones[arm_joint - 1]
         wide = 0.0 if self.one_view else s.wide_fraction
         if wide > 0:
-            x = self._wide_draws(key, x, means, parent_now, radius, wide)
+            far = self._onto_sphere(j, means + s.wide_sigma * z, parent_now)
+            pick = jax.random.uniform(jax.random.fold_in(key, 2), (x.shape[0],), x.dtype)
+            x = jnp.where((pick < wide)[:, None], far, x)
         image = self._image_term()
         num = int(round(s.image_fraction * x.shape[0]))
         if image is None or arm_joint != max(image[1].joints) or num == 0:
@@ -361,6 +370,7 @@ class ArmModel:
         index, term = image
         cam = jax.tree.map(lambda a: a[0], self.scene.cameras)
         reference = dynamics.references[0, self.table.reference_of[index]]
+        centre, radius = self._sphere(arm_joint, current)
         win = seeding.window(s, cam, obs[0], reference, centre, radius)
         drawn = seeding.draw(jax.random.fold_in(key, 1), cam, win, centre, radius, num)
         usable = jnp.any(jnp.isfinite(win.log_prob))
@@ -375,17 +385,6 @@ class ArmModel:
         r = s.image_fraction
         log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
         return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)
-
-    def _wide_draws(self, key, x, means, parent_now, radius, share):
-        """Each particle, with probability `share`, drawn `wide_sigma` mm per axis around its
-        predicted mean instead, back on the bone-length sphere. The standard normal draw is
-        `perturb`'s own (same key), scaled: a particle is narrow or wide, never both, so
-        one draw serves either, and the program holds one generator fewer."""
-        z = jax.random.normal(key, x.shape, x.dtype)
-        far = means + self.settings.wide_sigma * z
-        far = jax.vmap(sphere_project, in_axes=(0, 0, None))(far, parent_now, radius)
-        pick = jax.random.uniform(jax.random.fold_in(key, 2), (x.shape[0],), x.dtype)
-        return jnp.where((pick < share)[:, None], far, x)
 
     def _image_term(self):
         """(index, term) in the table of `Settings.image_term`, None when it is not there."""
