@@ -26,13 +26,6 @@ import hjm_jax as hjm
 from hjm_jax.settings import SEED_TERMS, TERMS
 
 
-def _without(settings, *names):
-    """Terms switched off (weight 0: still a reference for the terms that compare with it)."""
-    return settings._replace(
-        terms=tuple(t._replace(weight=0.0) if t.name in names else t for t in settings.terms)
-    )
-
-
 def _with(settings, *names):
     return settings._replace(terms=settings.terms + tuple(TERMS[n] for n in names))
 
@@ -49,7 +42,7 @@ def configurations() -> dict[str, hjm.Settings]:
     out["+width with depth"] = paper._replace(
         measure_width=True, limb_fill=default.limb_fill, width_with_depth=True
     )
-    out["+shoulder_template"] = _with(_without(paper, "shoulder_patch"), "shoulder_template")
+    out["+shoulder_template"] = _with(suite.without_terms(paper, "shoulder_patch"), "shoulder_template")
     out["+forearm in the elbow's factor"] = paper._replace(
         terms=tuple(TERMS["forearm"] if t == seed_forearm else t for t in paper.terms)
     )
@@ -65,11 +58,12 @@ def configurations() -> dict[str, hjm.Settings]:
     out["default +width with depth"] = default._replace(width_with_depth=True)
     out["default +image proposals"] = default._replace(image_fraction=0.25)
     for t in default.terms:
-        out[f"-{t.name}"] = _without(default, t.name)
+        out[f"-{t.name}"] = suite.without_terms(default, t.name)
     out["-forearm in the elbow's factor"] = default._replace(
         terms=tuple(seed_forearm if t.name == "forearm" else t for t in default.terms)
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
+    in_default = {t.name for t in default.terms}
     for name in (
         "forearm_edges",
         "upper_arm_edges",
@@ -79,7 +73,7 @@ def configurations() -> dict[str, hjm.Settings]:
         "hand_background",
         "forearm_sides",
     ):
-        if name not in {t.name for t in default.terms}:
+        if name not in in_default:
             out[f"default +{name}"] = _with(default, name)
     out["-drift"] = default._replace(drift=0.0)
     out["default, drift 0.1"] = default._replace(drift=0.1)

@@ -45,10 +45,7 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "without the penalty gate": (200, d._replace(penalty_gate=False)),
         "without wide draws": (200, d._replace(wide_fraction=0.0)),
         "wide draws 0.2": (200, d._replace(wide_fraction=0.2)),
-        "without the upper arm's edges": (
-            200,
-            d._replace(terms=tuple(t for t in d.terms if t.name != "upper_arm_edges")),
-        ),
+        "without the upper arm's edges": (200, suite.without_terms(d, "upper_arm_edges")),
         "fixed proposal": (200, d._replace(proposal="fixed")),
         "fixed proposal + image proposals 0.25 (an earlier default)": (
             200,

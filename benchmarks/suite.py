@@ -128,5 +128,13 @@ def track_all(paths, settings, particles=200, seed=0, prepare=None) -> Timed:
     return Timed(runs, float(np.median(times)) if times else float("nan"), first)
 
 
+def without_terms(settings: hjm.Settings, *names: str) -> hjm.Settings:
+    """Terms switched off (weight 0: still a reference for the terms that compare with it;
+    the tracks are those of the table without them)."""
+    return settings._replace(
+        terms=tuple(t._replace(weight=0.0) if t.name in names else t for t in settings.terms)
+    )
+
+
 def motion_of(path: Path) -> str:
     return path.name.split("-")[0]
