@@ -46,6 +46,7 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "without wide draws": (200, d._replace(wide_fraction=0.0)),
         "wide draws 0.2": (200, d._replace(wide_fraction=0.2)),
         "without the upper arm's edges": (200, suite.without_terms(d, "upper_arm_edges")),
+        "regions at frame 0's size": (200, d._replace(width_with_depth_views=False)),
         "fixed proposal": (200, d._replace(proposal="fixed")),
         "fixed proposal + image proposals 0.25 (an earlier default)": (
             200,

@@ -42,6 +42,7 @@ def configurations() -> dict[str, hjm.Settings]:
         "2 layers": default._replace(layers=2),
         "no image proposals": default._replace(image_fraction=0.0),
         "MCMC 1 step": default._replace(mcmc_steps=1),
+        "regions at frame 0's size": default._replace(width_with_depth_views=False),
     }
 
 

@@ -239,12 +239,16 @@ class Settings(NamedTuple):
     # and extrapolating it makes the drift run away. Several views see depth: gain 1 there.
     depth_velocity_gain: float = 0.0
     # Appearance: regions and colour histograms. Regions are sized by each limb's apparent
-    # width: read off frame 0 per view (`measure_width`), else the seed's ArmHeight; with
-    # `width_with_depth` it then follows the limb's depth (z0 / z), a weak depth cue.
+    # width: read off frame 0 per view (`measure_width`), else the seed's ArmHeight; it then
+    # follows the limb's depth (z0 / z) with several views (`width_with_depth_views`: they
+    # see depth, and a body walking towards a camera grows in it), and with one view only
+    # when `width_with_depth` (there the depth is the filter's weakest guess, and the size
+    # a weak cue to it: sizing by it measured worse, README).
     arm_height: float = 10.0  # the seed's ArmHeight, px
     measure_width: bool = True
     width_edge: float = 0.5  # a strip stops being the limb below this similarity to its axis
-    width_with_depth: bool = False
+    width_with_depth: bool = False  # with one view too
+    width_with_depth_views: bool = True
     limb_fill: float = 0.7  # the limb rectangle's height over the limb's width
     disc_scale: float = 0.6  # a disc's radius over its limb's width
     beyond: float = 1.5  # length of the region beyond a limb's end, in widths
@@ -361,6 +365,7 @@ class Settings(NamedTuple):
             terms=SEED_TERMS,
             measure_width=False,
             width_with_depth=False,
+            width_with_depth_views=False,
             limb_fill=1.0,
             estimator="mean",
             image_fraction=0.0,

@@ -270,3 +270,36 @@ def test_edge_score_is_the_contrast_across_the_sides_and_peaks_on_the_outline():
     assert np.mean(pairs) == pytest.approx(contrast, abs=1e-6)
     assert score(160.0) == pytest.approx(contrast, abs=0.02)
     assert score(166.0) < 0.7 * score(160.0)
+
+
+def test_region_widths_follow_depth_with_several_views_by_default_and_one_view_on_request():
+    """A limb carried from 3 m to 2 m (a body walking towards the camera) looks 1.5 times as
+    wide: the regions' widths are frame 0's times z0 / z (z the mean depth of the region's
+    joints, computed here in NumPy) with several views at the defaults, and with one view
+    only with `width_with_depth`; the seed's filter keeps frame 0's."""
+    cam = _bar_camera()
+    pose0 = np.array([[0.0, -300.0, 3000.0], [0.0, 0.0, 3100.0], [0.0, 300.0, 3200.0]])
+    pose = pose0 - [0.0, 0.0, 1000.0]
+    terms = (S.terms[0], hjm.settings.TERMS["hand_disc"])  # upper arm (joints 0, 1); wrist
+    w0 = np.array([16.0, 11.0])
+
+    def widths(settings, views):
+        cams = stack([cam] * views)
+        depths0 = likelihood.depths(cams, jnp.asarray(pose0, jnp.float32))
+        geometry = likelihood.Geometry(jnp.tile(jnp.asarray(w0, jnp.float32), (views, 1)), depths0)
+        out = likelihood.region_widths(
+            settings, terms, cams, jnp.asarray(pose, jnp.float32), geometry
+        )
+        return np.asarray(out)
+
+    z0, z = pose0[:, 2], pose[:, 2]
+    followed = np.array([w0[0] * z0[:2].mean() / z[:2].mean(), w0[1] * z0[2] / z[2]])
+    assert followed == pytest.approx([23.805, 16.0], abs=0.001)  # 1.49 and 1.45 times wider
+    np.testing.assert_allclose(widths(S, 3), np.tile(followed, (3, 1)), rtol=1e-5)
+    np.testing.assert_allclose(widths(S, 1), w0[None], rtol=1e-6)
+    np.testing.assert_allclose(
+        widths(S._replace(width_with_depth=True), 1), followed[None], rtol=1e-5
+    )
+    np.testing.assert_allclose(widths(hjm.Settings.paper(), 3), np.tile(w0, (3, 1)), rtol=1e-6)
+    no_views = S._replace(width_with_depth_views=False)
+    np.testing.assert_allclose(widths(no_views, 3), np.tile(w0, (3, 1)), rtol=1e-6)

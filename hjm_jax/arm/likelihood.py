@@ -127,7 +127,7 @@ def template_region(settings: Settings, uv, width, density: int = 1) -> Points:
     by sample with frame 0 (a spatial template, not a histogram): around the shoulder it
     holds the torso's edge, the neck and what is behind, and pins the body in the image.
     Its layout follows the region's size, so a body nearer the camera matches a larger
-    square (with `width_with_depth`)."""
+    square when the widths follow depth (`region_widths`)."""
     del density  # compared point by point: the reference has the same samples
     return appearance.square_points(
         uv[0], side=settings.template_scale * width, n=settings.template_samples
@@ -302,12 +302,14 @@ def region_widths(
     geometry: Geometry | None,
 ) -> Float[Array, "views terms"]:
     """The limb width (px) that sizes each term's region in each view: the seed's ArmHeight
-    without a geometry; else the frame-0 width, times z0 / z of the region's joints when
-    `width_with_depth` (a limb nearer the camera looks wider)."""
+    without a geometry; else the frame-0 width, times z0 / z of the region's joints (a limb
+    nearer the camera looks wider) with several views and `width_with_depth_views`, or
+    `width_with_depth`."""
     num_views = cameras.R.shape[0]
     if geometry is None:
         return jnp.full((num_views, len(terms)), settings.arm_height, jnp.float32)
-    z = depths(cameras, pose) if settings.width_with_depth else None
+    follow = settings.width_with_depth or (num_views > 1 and settings.width_with_depth_views)
+    z = depths(cameras, pose) if follow else None
     cols = []
     for t in terms:
         w = geometry.widths[:, limb_of(t)]
