@@ -41,9 +41,10 @@ def _model(settings, frames, cams, pose, weights=None):
 
 def test_view_scores_are_each_views_own_scores_weighted(three_views):
     """The per-view scores of three views equal the scores of three one-view scenes; the
-    weighted reduction equals the weighted sum (a prior counted once)."""
+    weighted reduction equals the weighted sum (a prior counted once). Regions follow depth
+    in both (a one-view scene sizes them by depth only when asked)."""
     frames, cams, truth = three_views
-    s = Settings()
+    s = Settings(width_with_depth=True)
     pose = jnp.asarray(truth[1] + np.array([[0, 0, 0], [15, -5, 10], [-20, 10, 5]]), jnp.float32)
     weights = np.array([0.5, 1.0, 2.0])
     model = _model(s, frames, cams, truth[0], weights)
