@@ -128,6 +128,23 @@ TERMS = {
         # error fell from 21 to 18 mm on the tuning material and from 34 to 21 mm on
         # sequences rendered after the choice; with one view the same within the spread.
         Term("upper_arm_edges", "edges", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW), weight=0.5),
+        # The region past the elbow along the upper arm must not look like the upper arm:
+        # where the forearm folds back over the upper arm (a boxer's guard, a hand raised to
+        # the face) an elbow placed halfway along the fold scores its limbs and disc as well
+        # as the true one, but the sleeve continues beyond it. Gated by frame 0 as the
+        # forearm's (a straight arm's forearm continues the sleeve). In the defaults: one
+        # view, tracker seeds 0-5, elbow / wrist 8.4 / 9.5 -> 7.4 / 9.3 px on the tuning
+        # material (runs above 10 px 87 -> 71 of 216), 13.1 / 14.3 -> 11.6 / 13.2 px on
+        # sequences not tuned on; three views there 19.8 / 18.6 -> 18.1 / 17.7 mm.
+        Term(
+            "upper_arm_beyond",
+            "beyond",
+            (SHOULDER, ELBOW),
+            factors=(ELBOW,),
+            weight=0.25,
+            kind="penalty",
+            reference="upper_arm",
+        ),
         # Measured and left out of the defaults (README: they did not pay on plain clothing
         # over real photographs): the forearm's edges (the jabs' wrists worse), bands beside
         # the limbs against the limbs' references, and the background model's terms.
@@ -190,6 +207,7 @@ DEFAULT_TERMS = tuple(
         "forearm_beyond",
         "flexion",
         "upper_arm_edges",
+        "upper_arm_beyond",
     )
 )
 

@@ -68,6 +68,15 @@ def _one_term(model, term, pose, obs, frame0, pose0):
     return float(_term_score(model.settings, table, obs, cams, pose, frame0, pose0, geometry))
 
 
+def _folded(terms, scores, gates):
+    """-scale (sum_sim w (1 - s) + sum_pen w g s), from each term's own score and gate."""
+    return -20.0 * sum(
+        t.weight
+        * ((1 - scores[t.name]) if t.kind == "similarity" else gates[t.name] * scores[t.name])
+        for t in terms
+    )
+
+
 @pytest.mark.parametrize("root", ["tracked", "fixed"])
 def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     """Each factor's log-likelihood is -scale (sum_sim w (1 - s) + sum_pen w g s) over exactly
@@ -98,11 +107,7 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         scores = {t.name: _one_term(model, t, pose, obs, frame0, pose0) for t in active}
         # A penalty counts as far as its gate says (tested on its own below).
         gates = {t.name: float(model.scene.gates[0, i]) for i, t in enumerate(active)}
-        want = -20.0 * sum(
-            t.weight
-            * ((1 - scores[t.name]) if t.kind == "similarity" else gates[t.name] * scores[t.name])
-            for t in active
-        )
+        want = _folded(active, scores, gates)
         assert float(chain_scored.log_likelihood[p]) == pytest.approx(want, abs=1e-4)
         # The elbow's factor, scored with the shoulder where the pose has it.
         j = model.chain.index(ELBOW)
@@ -110,8 +115,10 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         dyn = model.init_dynamics(current)
         got = jax.jit(model.score, static_argnums=0)(j, pose[ELBOW][None], current, dyn, obs)
         mine = [t for t in active if ELBOW in t.factors]
-        want = -20.0 * sum(t.weight * (1 - scores[t.name]) for t in mine)
-        assert float(got.log_likelihood[0]) == pytest.approx(want, abs=1e-4)
+        assert any(t.kind == "penalty" for t in mine)  # the penalty beyond the elbow
+        assert float(got.log_likelihood[0]) == pytest.approx(_folded(mine, scores, gates), abs=1e-4)
+        # The reported similarity: the similarity terms' weighted mean (penalties not in it).
+        mine = [t for t in mine if t.kind == "similarity"]
         sim = sum(t.weight * scores[t.name] for t in mine) / sum(t.weight for t in mine)
         assert float(got.similarity[0]) == pytest.approx(sim, abs=1e-6)
 

@@ -28,15 +28,15 @@ def second(scene_sequence):
 
 # Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2,
 # fixed in advance: (elbow mean, elbow worst, wrist mean, wrist worst). Measured over motions
-# 0-1 and filter seeds 0-5 at the defaults of 2026-12-15 (penalty gate, template drift, the
-# penalty beyond the wrist at 0.25, the upper arm's edges): HJM fixed 13.1 / 14.8 / 33.8 /
-# 41.3, naive fixed (N=30) 12.0 / 13.6 / 30.2 / 36.5, HJM tracked 15.5 / 18.6 / 35.2 / 47.7;
-# the do-nothing track 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the measured
-# figures, rounded up.
+# 0-1 and filter seeds 0-5 at the defaults of 2026-12-16 (penalty gate, template drift, the
+# penalties beyond the wrist and the elbow at 0.25, the upper arm's edges): HJM fixed 12.9 /
+# 16.2 / 33.2 / 41.5, naive fixed (N=30) 10.1 / 11.8 / 25.4 / 33.1, HJM tracked 14.3 / 16.3 /
+# 35.6 / 42.4; the do-nothing track 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the
+# measured figures, rounded up.
 BOUNDS = {
-    ("hjm", "fixed", 100): (20.0, 23.0, 51.0, 62.0),
-    ("naive", "fixed", 30): (18.0, 21.0, 46.0, 55.0),
-    ("hjm", "tracked", 100): (24.0, 28.0, 53.0, 72.0),
+    ("hjm", "fixed", 100): (20.0, 25.0, 50.0, 63.0),
+    ("naive", "fixed", 30): (16.0, 18.0, 39.0, 50.0),
+    ("hjm", "tracked", 100): (22.0, 25.0, 54.0, 64.0),
 }
 
 
