@@ -86,5 +86,10 @@ def run_chunk(
     return scan_frames(make_filter(scene, static).step, key, state, frames, frame_indices, valid)
 
 
-start_jit = jax.jit(start, static_argnames="static")
+# The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion
+# emitters, which halves its compilation (measured: 0.9-1.2 -> 0.6-0.7 s) for the same
+# numbers bit for bit, in a run of about a millisecond either way. The chunk program keeps
+# them: without, it compiles a second faster but runs 20-45 % slower per frame.
+START_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+start_jit = jax.jit(start, static_argnames="static", compiler_options=START_COMPILER_OPTIONS)
 run_chunk_jit = jax.jit(run_chunk, static_argnames="static", donate_argnames="state")
