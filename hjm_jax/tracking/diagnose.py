@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjm_jax.arm import likelihood
-from hjm_jax.arm.model import make_scene
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.sequence import Sequence
 from hjm_jax.errors import InputError
 from hjm_jax.settings import Settings
+from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import resolve
 
 
@@ -77,14 +77,15 @@ def term_scores(
     cams = stack(seq.cameras)
     chunks = seq.packed_chunks(1)
     _, first = next(chunks)
-    scene = jax.jit(make_scene, static_argnames=("settings", "chain"))(
-        settings,
-        chain,
+    # The tracker's own start program: the poses are scored against the very scene (the
+    # references, widths and gates of frame 0) a track of this sequence uses.
+    scene, _ = programs.start_jit(
         jnp.asarray(first[0]),
         cams,
         jnp.asarray(seq.init, jnp.float32),
         jnp.asarray(seq.view_weights, jnp.float32),
-        {k: jnp.float32(v) for k, v in options.settings.traced().items()},
+        options.settings.traced(),
+        static=programs.Static(settings, options.method, chain, options.particles),
     )
     refresh_from = arr[names.index(background_from)] if background_from in names else None
     background, age, out = scene.background, 0, []
