@@ -56,6 +56,7 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
         "image proposals 0.5": (200, d._replace(image_fraction=0.5)),
         "2 layers": (200, d._replace(layers=2)),
         "2 layers at N=100 (equal time)": (100, d._replace(layers=2)),
+        "N=400 (twice the particles)": (400, d),
     }
 
 
