@@ -36,8 +36,8 @@ WALKS = ("walk", "approach")
 
 
 def configurations() -> dict[str, tuple[int, hjm.Settings]]:
-    """name -> (N per joint, settings): the defaults, each search option changed alone, and
-    layers traded for particles at about equal time."""
+    """name -> (N per joint, settings): the defaults, each search option changed alone,
+    layers traded for particles at about equal time, and twice the particles."""
     d = hjm.Settings()
     return {
         "default": (200, d),
