@@ -12,6 +12,7 @@ Written for one hypothesis (one arm pose); the model `vmap`s it over particles.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -241,6 +242,12 @@ def term_table(settings: Settings, chain: Chain) -> Table:
     return Table(terms, tuple(references), tuple(reference_of))
 
 
+# This, `_edge_pairs` and `project_pose` are jitted so that each is traced once per distinct
+# argument: the chunk program calls them from every factor, the references and the drift,
+# and tracing them anew at each site was a quarter of the first call's tracing time
+# (README, Benchmarks). The compiled programs do the same (XLA inlines the calls; the
+# tracks are bit for bit the same).
+@partial(jax.jit, static_argnums=(0, 1, 4))
 def _region_points(settings: Settings, term: Term, uv, widths, density: int) -> Points:
     """A term's region in every view: (V, S) sample xs, ys and kernel weights, from the
     views' (V, J, 2) joint projections and the region's (V,) widths."""
@@ -249,6 +256,7 @@ def _region_points(settings: Settings, term: Term, uv, widths, density: int) -> 
     return jax.vmap(lambda p, w: sampler(settings, p[joints], w, density))(uv, widths)
 
 
+@partial(jax.jit, static_argnums=(0, 1))
 def _edge_pairs(settings: Settings, term: Term, uv, widths):
     """An edges term's (inner, outer) sample pairs in every view, (V, 2S, 2) each."""
     joints = np.asarray(term.joints)
@@ -279,6 +287,7 @@ def _sample(
     return jnp.asarray(views), stack(xs), stack(ys), stack(ws)
 
 
+@jax.jit
 def project_pose(cameras: Camera, pose: Float[Array, "joints 3"]):
     """Every joint's pixel position (V, J, 2) in every view, and whether it is visible."""
     return jax.vmap(lambda cam: jax.vmap(project, (None, 0))(cam, pose))(cameras)
