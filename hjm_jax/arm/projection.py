@@ -7,6 +7,7 @@ pytree with the fields of `hjm_jax.data.calibration.Camera` holding arrays; the 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -15,21 +16,19 @@ from hjm_jax.data.calibration import Camera, project_points
 
 
 def to_device(camera: Camera) -> Camera:
-    """A Camera with float32 JAX arrays (width and height as float32 scalars)."""
-    return Camera(
-        K=jnp.asarray(np.asarray(camera.K), jnp.float32),
-        dist=jnp.asarray(np.asarray(camera.dist), jnp.float32),
-        R=jnp.asarray(np.asarray(camera.R), jnp.float32),
-        t=jnp.asarray(np.asarray(camera.t), jnp.float32),
-        width=jnp.asarray(camera.width, jnp.float32),
-        height=jnp.asarray(camera.height, jnp.float32),
-    )
+    """A Camera with float32 JAX arrays (width and height as float32 scalars). Converted on
+    the host and put on the device as they are: no small programs to compile."""
+    return Camera(*(jax.device_put(_host32(f)) for f in camera))
 
 
 def stack(cameras: list[Camera]) -> Camera:
     """Stack views into one Camera whose arrays have a leading view axis."""
-    devs = [to_device(c) for c in cameras]
-    return Camera(*(jnp.stack(field) for field in zip(*devs, strict=True)))
+    fields = zip(*cameras, strict=True)
+    return Camera(*(jax.device_put(np.stack([_host32(f) for f in field])) for field in fields))
+
+
+def _host32(value) -> np.ndarray:
+    return np.asarray(value, np.float32)
 
 
 def project(

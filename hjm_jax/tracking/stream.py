@@ -17,7 +17,6 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from hjm_jax.arm import projection
@@ -45,7 +44,7 @@ class _OneDevice:
         state, out = programs.run_chunk_jit(
             key, state, jax.device_put(frames[0]), ts[0], valid[0], scene, static=static
         )
-        return state, jax.tree.map(lambda a: a[None], out)
+        return state, [out]  # one device's results: `collect` stacks them on the host
 
 
 class _Sharded:
@@ -145,8 +144,9 @@ def drive(
             frame0[b] = frame0[0]  # padding entries run on a copy of a real one, masked out
     filled = [s or lead for s in seqs]
     cameras = [projection.stack(s.cameras) for s in filled]
-    poses = [jnp.asarray(s.init, jnp.float32) for s in filled]
-    weights = [jnp.asarray(s.view_weights, jnp.float32) for s in filled]
+    # Converted on the host and put on the device as they are: no small programs to compile.
+    poses = [jax.device_put(np.asarray(s.init, np.float32)) for s in filled]
+    weights = [jax.device_put(np.asarray(s.view_weights, np.float32)) for s in filled]
     t0 = time.perf_counter()
     scene, state, keys = devices.start(
         frame0, cameras, poses, weights, traced, jax.random.PRNGKey(options.seed), static
