@@ -18,17 +18,13 @@ from hjm_jax.data.calibration import Camera, project_points
 def to_device(camera: Camera) -> Camera:
     """A Camera with float32 JAX arrays (width and height as float32 scalars). Converted on
     the host and put on the device as they are: no small programs to compile."""
-    return Camera(*(jax.device_put(_host32(f)) for f in camera))
+    return Camera(*(jax.device_put(np.asarray(f, np.float32)) for f in camera))
 
 
 def stack(cameras: list[Camera]) -> Camera:
     """Stack views into one Camera whose arrays have a leading view axis."""
     fields = zip(*cameras, strict=True)
-    return Camera(*(jax.device_put(np.stack([_host32(f) for f in field])) for field in fields))
-
-
-def _host32(value) -> np.ndarray:
-    return np.asarray(value, np.float32)
+    return to_device(Camera(*(np.stack([np.asarray(f) for f in field]) for field in fields)))
 
 
 def project(

@@ -32,7 +32,8 @@ class Stopped(Exception):
 
 
 class _OneDevice:
-    """One sequence through the single-sequence programs; results gain a batch axis of 1."""
+    """One sequence through the single-sequence programs; its results come as a list of one
+    device's, as `_Sharded`'s do, and gain their batch axis of 1 in `collect`."""
 
     def start(self, frame0, cameras, poses, weights, traced, key, static):
         scene, state = programs.start_jit(
@@ -44,7 +45,7 @@ class _OneDevice:
         state, out = programs.run_chunk_jit(
             key, state, jax.device_put(frames[0]), ts[0], valid[0], scene, static=static
         )
-        return state, [out]  # one device's results: `collect` stacks them on the host
+        return state, [out]
 
 
 class _Sharded:
