@@ -15,7 +15,7 @@ from hjm_jax.arm.model import ArmModel, make_scene
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.calibration import camera_from_dict
 from hjm_jax.joints import chain
-from hjm_jax.settings import Settings
+from hjm_jax.settings import SEED_TERMS, Settings
 
 SHOULDER = np.array([-200.0, 0.0, 1450.0])
 
@@ -211,9 +211,18 @@ def test_mcmc_moves_keep_the_dynamics_prior_when_the_image_says_nothing():
 
 
 def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
+    """Every other setting at its default, but the seed's likelihood: the options' code paths
+    are the same with any term table, and the default table's gradients (finite, raising the
+    soft likelihood) are tested above; with it this program compiled in 77 s, 42 s so."""
     videos, cams, truth = rendered_views(6, seed=5, views=2)
     seq = hjm.Sequence.from_arrays(videos, cams, truth[0], truth=truth)
-    s = Settings(refine_steps=2, refine_shift=True, mcmc_steps=1, view_weighting="discrimination")
+    s = Settings(
+        terms=SEED_TERMS,
+        refine_steps=2,
+        refine_shift=True,
+        mcmc_steps=1,
+        view_weighting="discrimination",
+    )
     first = hjm.track(seq, particles=16, settings=s, seed=0)
     assert np.all(np.isfinite(first.joints))
     with count_compiles() as n:
