@@ -211,9 +211,10 @@ def test_mcmc_moves_keep_the_dynamics_prior_when_the_image_says_nothing():
 
 
 def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
-    """Every other setting at its default, but the seed's likelihood: the options' code paths
-    are the same with any term table, and the default table's gradients (finite, raising the
-    soft likelihood) are tested above; with it this program compiled in 77 s, 42 s so."""
+    """Every setting at its default but the term table, the seed's: the options' code paths
+    are the same with any table, and the default table's gradients (finite, raising the soft
+    likelihood) and MCMC moves are tested above. With the default table this program took
+    77 s to compile, with the seed's 42 s."""
     videos, cams, truth = rendered_views(6, seed=5, views=2)
     seq = hjm.Sequence.from_arrays(videos, cams, truth[0], truth=truth)
     s = Settings(

@@ -15,10 +15,15 @@ from jaxtyping import Array, Bool, Float
 from hjm_jax.data.calibration import Camera, project_points
 
 
+def on_device(value) -> Float[Array, "..."]:
+    """A host value as a float32 device array: converted on the host and put on the device
+    as it is, so no small conversion program is compiled for it."""
+    return jax.device_put(np.asarray(value, np.float32))
+
+
 def to_device(camera: Camera) -> Camera:
-    """A Camera with float32 JAX arrays (width and height as float32 scalars). Converted on
-    the host and put on the device as they are: no small programs to compile."""
-    return Camera(*(jax.device_put(np.asarray(f, np.float32)) for f in camera))
+    """A Camera with float32 JAX arrays (width and height as float32 scalars)."""
+    return Camera(*(on_device(f) for f in camera))
 
 
 def stack(cameras: list[Camera]) -> Camera:

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjm_jax.arm import likelihood
-from hjm_jax.arm.projection import stack
+from hjm_jax.arm.projection import on_device, stack
 from hjm_jax.data.sequence import Sequence
 from hjm_jax.errors import InputError
 from hjm_jax.settings import Settings
@@ -82,8 +82,8 @@ def term_scores(
     scene, _ = programs.start_jit(
         jnp.asarray(first[0]),
         cams,
-        jnp.asarray(seq.init, jnp.float32),
-        jnp.asarray(seq.view_weights, jnp.float32),
+        on_device(seq.init),
+        on_device(seq.view_weights),
         options.settings.traced(),
         static=programs.Static(settings, options.method, chain, options.particles),
     )

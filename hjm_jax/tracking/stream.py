@@ -145,9 +145,8 @@ def drive(
             frame0[b] = frame0[0]  # padding entries run on a copy of a real one, masked out
     filled = [s or lead for s in seqs]
     cameras = [projection.stack(s.cameras) for s in filled]
-    # Converted on the host and put on the device as they are: no small programs to compile.
-    poses = [jax.device_put(np.asarray(s.init, np.float32)) for s in filled]
-    weights = [jax.device_put(np.asarray(s.view_weights, np.float32)) for s in filled]
+    poses = [projection.on_device(s.init) for s in filled]
+    weights = [projection.on_device(s.view_weights) for s in filled]
     t0 = time.perf_counter()
     scene, state, keys = devices.start(
         frame0, cameras, poses, weights, traced, jax.random.PRNGKey(options.seed), static
