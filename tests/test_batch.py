@@ -58,7 +58,8 @@ print(json.dumps({{"devices": jax.device_count(), "joints": [t.joints.tolist() f
 
 
 def _run_sharded(devices: int, fraction: float = 0.0) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
     code = SHARDED.format(tests=str(Path(__file__).parent), fraction=fraction)
     out = subprocess.run(
         [sys.executable, "-c", code],
