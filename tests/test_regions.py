@@ -142,15 +142,22 @@ def test_tempering_exponent_is_the_largest_keeping_the_ess(target):
     rng = np.random.default_rng(3)
     ll = jnp.asarray(rng.normal(0, 30, 400), jnp.float32)
     beta = float(tempering_exponent(ll, target))
+    centred = np.asarray(ll, np.float64) - float(ll.max())
 
     def ess(b):
-        lw = b * (ll - ll.max())
-        return float(effective_sample_size(lw - jax.scipy.special.logsumexp(lw))) / 400
+        """The effective sample size's share, (sum w)^2 / (N sum w^2), at each exponent in
+        `b` (float64 NumPy, independent of the package)."""
+        lw = np.multiply.outer(np.atleast_1d(b), centred)
+        w = np.exp(lw - lw.max(-1, keepdims=True))
+        return w.sum(-1) ** 2 / (w * w).sum(-1) / centred.size
 
     grid = np.linspace(0, 1, 4001)[1:]
-    best = max(b for b in grid if ess(b) >= target)  # brute force
-    assert ess(beta) >= target - 1e-4
+    best = grid[ess(grid) >= target].max()  # brute force over the grid
+    assert ess(beta)[0] >= target - 1e-4
     assert beta == pytest.approx(best, abs=2e-3)
+    lw = beta * jnp.asarray(centred, jnp.float32)
+    share = float(effective_sample_size(lw - jax.scipy.special.logsumexp(lw))) / 400
+    assert share == pytest.approx(ess(beta)[0], rel=1e-4)
     assert float(tempering_exponent(ll * 1e-6, target)) == 1.0  # a flat likelihood: no softening
 
 
