@@ -109,8 +109,8 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
     scene, state0 = programs.start_jit(
         jnp.asarray(packed[0]),
         projection.stack(seq.cameras),
-        jnp.asarray(seq.init, jnp.float32),
-        jnp.asarray(seq.view_weights, jnp.float32),
+        projection.on_device(seq.init),
+        projection.on_device(seq.view_weights),
         options.settings.traced(),
         static=static,
     )
