@@ -156,7 +156,7 @@ def test_tempering_exponent_is_the_largest_keeping_the_ess(target):
     assert ess(beta)[0] >= target - 1e-4
     assert beta == pytest.approx(best, abs=2e-3)
     lw = beta * jnp.asarray(centred, jnp.float32)
-    share = float(effective_sample_size(lw - jax.scipy.special.logsumexp(lw))) / 400
+    share = float(effective_sample_size(lw - jax.scipy.special.logsumexp(lw))) / centred.size
     assert share == pytest.approx(ess(beta)[0], rel=1e-4)
     assert float(tempering_exponent(ll * 1e-6, target)) == 1.0  # a flat likelihood: no softening
 
