@@ -39,9 +39,6 @@ def configurations() -> dict[str, hjm.Settings]:
     out = {"paper": paper}
     out["+mode estimate"] = paper._replace(estimator="mode")
     out["+measured width"] = paper._replace(measure_width=True, limb_fill=default.limb_fill)
-    out["+width with depth"] = paper._replace(
-        measure_width=True, limb_fill=default.limb_fill, width_with_depth=True
-    )
     out["+shoulder_template"] = _with(suite.without_terms(paper, "shoulder_patch"), "shoulder_template")
     out["+forearm in the elbow's factor"] = paper._replace(
         terms=tuple(TERMS["forearm"] if t == seed_forearm else t for t in paper.terms)
@@ -55,7 +52,6 @@ def configurations() -> dict[str, hjm.Settings]:
     out["-measured width"] = default._replace(measure_width=False, limb_fill=1.0)
     out["-template drift"] = default._replace(template_drift=0.0)
     out["-penalty gate"] = default._replace(penalty_gate=False)
-    out["default +width with depth"] = default._replace(width_with_depth=True)
     out["default +image proposals"] = default._replace(image_fraction=0.25)
     for t in default.terms:
         out[f"-{t.name}"] = suite.without_terms(default, t.name)
@@ -64,15 +60,7 @@ def configurations() -> dict[str, hjm.Settings]:
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
     in_default = {t.name for t in default.terms}
-    for name in (
-        "forearm_edges",
-        "upper_arm_edges",
-        "forearm_bands",
-        "upper_arm_bands",
-        "forearm_background",
-        "hand_background",
-        "forearm_sides",
-    ):
+    for name in ("upper_arm_edges",):
         if name not in in_default:
             out[f"default +{name}"] = _with(default, name)
     out["-drift"] = default._replace(drift=0.0)

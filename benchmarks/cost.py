@@ -32,9 +32,7 @@ CONFIGURATIONS = {
     "fixed proposal with image proposals (the former default)": _DEFAULT._replace(
         proposal="fixed", image_fraction=0.25
     ),
-    "views by discrimination": _DEFAULT._replace(view_weighting="discrimination"),
     "refine 3 steps": _DEFAULT._replace(refine_steps=3),
-    "MCMC 1 step": _DEFAULT._replace(mcmc_steps=1),
 }
 
 

@@ -31,17 +31,14 @@ def configurations() -> dict[str, hjm.Settings]:
     return {
         "default": default,
         "views summed": default._replace(view_weighting="none"),
-        "views by discrimination": default._replace(view_weighting="discrimination"),
         "refine 3": default._replace(refine_steps=3),
         "refine 5": default._replace(refine_steps=5),
-        "refine 5 + shift particles": default._replace(refine_steps=5, refine_shift=True),
         "views summed + refine 3": default._replace(view_weighting="none", refine_steps=3),
         "motion proposal": default._replace(proposal="motion"),
         "motion without image proposals": default._replace(proposal="motion", image_fraction=0.0),
         "fixed proposal": default._replace(proposal="fixed"),
         "2 layers": default._replace(layers=2),
         "no image proposals": default._replace(image_fraction=0.0),
-        "MCMC 1 step": default._replace(mcmc_steps=1),
         "regions at frame 0's size": default._replace(width_with_depth_views=False),
     }
 

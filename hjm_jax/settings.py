@@ -25,7 +25,7 @@ INTERPOLATIONS = ("bilinear", "nearest")
 HISTOGRAMS = ("hard", "soft")
 TERM_KINDS = ("similarity", "penalty")
 ESTIMATORS = ("mode", "mean")
-VIEW_WEIGHTINGS = ("none", "visibility", "discrimination")
+VIEW_WEIGHTINGS = ("none", "visibility")
 PROPOSALS = ("fixed", "motion")
 # Region samplers and priors (`hjm_jax.arm.likelihood`) and how many arm joints each reads.
 REGION_JOINTS = {
@@ -33,16 +33,11 @@ REGION_JOINTS = {
     "limb": 2,
     "disc": 1,
     "beyond": 2,
-    "bands": 2,
     "template": 1,
     "edges": 2,
     "flexion": 3,
 }
 PRIOR_REGIONS = ("flexion",)
-# A term whose reference is this compares its region with the same region of the background
-# model (frame 0, refreshed where the arm is not) rather than with a frame-0 region.
-BACKGROUND = "@background"
-
 # Arm joints, in SPEC's order: the seed's j0, j1, j2.
 SHOULDER, ELBOW, WRIST = 0, 1, 2
 
@@ -54,8 +49,9 @@ class Term(NamedTuple):
         name: unique within the table.
         region: the sampler, a key of `REGION_JOINTS`: "patch" (a square around one joint),
             "limb" (the rectangle between two joints), "disc" (around one joint), "beyond"
-            (the limb's continuation past its child joint), "bands" (strips outside the
-            limb's long sides); or a prior on the pose with no image: "flexion" (the elbow
+            (the limb's continuation past its child joint), "template" (a square compared
+            sample by sample with frame 0), "edges" (the colour contrast across a limb's long
+            sides); or a prior on the pose with no image: "flexion" (the elbow
             past the human range, radians).
         joints: the arm joints the region is drawn from (parent first for two).
         factors: the arm joints whose HJM factor includes the term. A factor may include a
@@ -65,10 +61,7 @@ class Term(NamedTuple):
         kind: "similarity" (Bhattacharyya with the reference; enters the normaliser, the lost
             test and the reported similarity) or "penalty" (a similarity that should be low:
             subtracted, e.g. the region beyond a limb's end looking like the limb).
-        reference: the term whose frame-0 region is this term's reference ("" for its own),
-            or `BACKGROUND`: the same region in the background model. A penalty against the
-            background says "this must not look like what is behind the arm"; a similarity
-            against it (for the bands beside a limb) "this must".
+        reference: the term whose frame-0 region is this term's reference ("" for its own).
     """
 
     name: str
@@ -145,54 +138,6 @@ TERMS = {
             kind="penalty",
             reference="upper_arm",
         ),
-        # Measured and left out of the defaults (README: they did not pay on plain clothing
-        # over real photographs): the forearm's edges (the jabs' wrists worse), bands beside
-        # the limbs against the limbs' references, and the background model's terms.
-        Term("forearm_edges", "edges", (ELBOW, WRIST), factors=(WRIST,), weight=0.5),
-        Term(
-            "forearm_bands",
-            "bands",
-            (ELBOW, WRIST),
-            factors=(WRIST,),
-            weight=0.5,
-            kind="penalty",
-            reference="forearm",
-        ),
-        Term(
-            "upper_arm_bands",
-            "bands",
-            (SHOULDER, ELBOW),
-            factors=(SHOULDER, ELBOW),
-            weight=0.5,
-            kind="penalty",
-            reference="upper_arm",
-        ),
-        Term(
-            "forearm_background",
-            "limb",
-            (ELBOW, WRIST),
-            factors=(WRIST,),
-            weight=0.5,
-            kind="penalty",
-            reference=BACKGROUND,
-        ),
-        Term(
-            "hand_background",
-            "disc",
-            (WRIST,),
-            factors=(WRIST,),
-            weight=0.5,
-            kind="penalty",
-            reference=BACKGROUND,
-        ),
-        Term(
-            "forearm_sides",
-            "bands",
-            (ELBOW, WRIST),
-            factors=(WRIST,),
-            weight=0.5,
-            reference=BACKGROUND,
-        ),
     )
 }
 # The default likelihood (the seed's shoulder patch gives way to the template).
@@ -259,19 +204,15 @@ class Settings(NamedTuple):
     # Appearance: regions and colour histograms. Regions are sized by each limb's apparent
     # width: read off frame 0 per view (`measure_width`), else the seed's ArmHeight; it then
     # follows the limb's depth (z0 / z) with several views (`width_with_depth_views`: they
-    # see depth, and a body walking towards a camera grows in it), and with one view only
-    # when `width_with_depth` (there the depth is the filter's weakest guess, and the size
-    # a weak cue to it: sizing by it measured worse, README).
+    # see depth, and a body walking towards a camera grows in it; one view's depth is its
+    # weakest guess, docs/records).
     arm_height: float = 10.0  # the seed's ArmHeight, px
     measure_width: bool = True
     width_edge: float = 0.5  # a strip stops being the limb below this similarity to its axis
-    width_with_depth: bool = False  # with one view too
     width_with_depth_views: bool = True
     limb_fill: float = 0.7  # the limb rectangle's height over the limb's width
     disc_scale: float = 0.6  # a disc's radius over its limb's width
     beyond: float = 1.5  # length of the region beyond a limb's end, in widths
-    band_gap: float = 0.2  # between a limb's side and its band, in widths
-    band_width: float = 0.5  # of each band, in widths
     max_flexion: float = 155.0  # degrees: the elbow's human range ends here (the prior)
     # Spatial templates (region "template"): side in limb widths, samples per side, and the
     # colour difference (grey levels) at which a sample matches exp(-1/2).
@@ -290,11 +231,6 @@ class Settings(NamedTuple):
     template_drift: float = 2.5
     template_gate: float = 0.3
     edge_offset: float = 0.25  # region "edges": contrast measured this many widths either side
-    # The background model (for terms against `BACKGROUND`): frame 0, refreshed every
-    # `background_every` frames wherever the estimated arm is more than `background_margin`
-    # limb widths away (static cameras: what is not the arm is mostly what was there).
-    background_every: int = 10
-    background_margin: float = 2.5
     samples_along: int = 12
     samples_across: int = 4
     patch_size: float = 12.0  # side of the square around a joint's projection, px
@@ -338,24 +274,16 @@ class Settings(NamedTuple):
     # Views weighted by what they see, per term and frame (constant over a frame's particles,
     # so no hypothesis gains by hiding from a view): "visibility" scales a view by the share
     # of the term's region inside it at the predicted pose, times for a limb how much of its
-    # length it sees (end-on: little); "discrimination" also by how much the view's scores
-    # spread over this frame's particles (a view that cannot tell them apart, or sees only an
-    # occluder, counts less). The weights keep each term's total, so one view is unchanged.
+    # length it sees (end-on: little). The weights keep each term's total, so one view is
+    # unchanged.
     view_weighting: str = "visibility"
     # Gradient refinement (optax): after a joint's estimate, `refine_steps` normalised
     # gradient steps of the soft-histogram log-likelihood of its factor (bilinear sampling),
     # the first `refine_rate` mm long, each `refine_decay` of the last, kept on the
-    # bone-length sphere; the best point met is kept. `refine_shift` moves the joint's
-    # particles with its estimate.
+    # bone-length sphere; the best point met is kept.
     refine_steps: int = 0
     refine_rate: float = 4.0
     refine_decay: float = 0.7
-    refine_shift: bool = False
-    # Gradient-informed MCMC (resample-move): after weighting, each joint's particles are
-    # resampled and moved by `mcmc_steps` Langevin (MALA) steps of std `mcmc_step` mm on its
-    # sphere, accepted against the soft likelihood times the dynamics prior.
-    mcmc_steps: int = 0
-    mcmc_step: float = 3.0
     # Resampling.
     resampler: str = "systematic"
     resample_threshold: float = 1.0  # resample when ESS < threshold * N (1.0: every frame)
@@ -382,7 +310,6 @@ class Settings(NamedTuple):
         seed = dict(
             terms=SEED_TERMS,
             measure_width=False,
-            width_with_depth=False,
             width_with_depth_views=False,
             limb_fill=1.0,
             estimator="mean",
@@ -410,17 +337,14 @@ class Settings(NamedTuple):
                 "settings.motion_gain, motion_along and motion_depth must be at least 0, "
                 "motion_max positive"
             )
-        if self.refine_steps < 0 or self.mcmc_steps < 0:
-            raise InputError("settings.refine_steps and mcmc_steps: must be at least 0")
-        if not self.refine_rate > 0 or not 0 < self.refine_decay <= 1 or not self.mcmc_step > 0:
-            raise InputError(
-                "settings.refine_rate and mcmc_step must be positive, refine_decay in (0, 1]"
-            )
+        if self.refine_steps < 0:
+            raise InputError("settings.refine_steps: must be at least 0")
+        if not self.refine_rate > 0 or not 0 < self.refine_decay <= 1:
+            raise InputError("settings.refine_rate must be positive, refine_decay in (0, 1]")
         for name in (
             "limb_fill",
             "disc_scale",
             "beyond",
-            "band_width",
             "mode_bandwidth",
             "template_scale",
             "template_sigma",
@@ -446,12 +370,8 @@ class Settings(NamedTuple):
             raise InputError(
                 "settings.layer_shrink in (0, 1] and layer_ess in (0, 1): out of range"
             )
-        if self.background_every < 1:
-            raise InputError("settings.background_every: must be at least 1")
-        if self.mode_steps < 0 or self.band_gap < 0 or self.background_margin < 0:
-            raise InputError(
-                "settings.mode_steps, band_gap and background_margin: must be at least 0"
-            )
+        if self.mode_steps < 0:
+            raise InputError("settings.mode_steps: must be at least 0")
         if len(self.sigma) != 3 or min(self.sigma) <= 0:
             raise InputError("settings.sigma: must hold three positive variances")
         for name in (
@@ -474,10 +394,6 @@ class Settings(NamedTuple):
             raise InputError("settings.terms: term names must be unique")
         regions = {t.name: t.region for t in terms}
         for t in terms:
-            if t.reference == BACKGROUND:
-                if t.region in PRIOR_REGIONS:
-                    raise InputError(f"settings.terms: {t.name}: a prior has no background")
-                continue
             if t.reference and t.reference not in names:
                 raise InputError(f"settings.terms: {t.name}'s reference {t.reference!r} is no term")
             if regions.get(t.reference) in PRIOR_REGIONS:

@@ -53,7 +53,7 @@ def _term_score(st, table, obs, cams, pose, frame0, pose0, geometry):
     refs = likelihood.reference_histograms(st, table, frame0, cams, pose0, geometry)
     templates = likelihood.reference_templates(st, table, frame0, cams, pose0, geometry)
     scores = likelihood.term_scores(
-        st, table, (0,), obs, cams, refs, jnp.ones(1), pose, None, geometry, None, templates
+        st, table, (0,), obs, cams, refs, jnp.ones(1), pose, None, geometry, templates
     )
     return scores[0]
 

@@ -41,10 +41,10 @@ def _model(settings, frames, cams, pose, weights=None):
 
 def test_view_scores_are_each_views_own_scores_weighted(three_views):
     """The per-view scores of three views equal the scores of three one-view scenes; the
-    weighted reduction equals the weighted sum (a prior counted once). Regions follow depth
-    in both (a one-view scene sizes them by depth only when asked)."""
+    weighted reduction equals the weighted sum (a prior counted once). Regions keep frame
+    0's widths in both, so the scenes differ only in their views."""
     frames, cams, truth = three_views
-    s = Settings(width_with_depth=True)
+    s = Settings(width_with_depth_views=False)
     pose = jnp.asarray(truth[1] + np.array([[0, 0, 0], [15, -5, 10], [-20, 10, 5]]), jnp.float32)
     weights = np.array([0.5, 1.0, 2.0])
     model = _model(s, frames, cams, truth[0], weights)
@@ -179,50 +179,19 @@ def test_refinement_raises_the_soft_likelihood_and_moves_towards_the_truth(three
     assert closer >= 9
 
 
-def test_mcmc_moves_keep_the_dynamics_prior_when_the_image_says_nothing():
-    """On a uniform grey frame every region looks alike: the target is the dynamics prior
-    alone, an isotropic Gaussian on the sphere around each particle's mean. Started at the
-    mean, 2000 particles after 40 MALA steps have its covariance in the tangent plane
-    (std of a sample variance of n draws: sqrt(2/n) relative, 3.2 % here; bound 12 %)."""
-    s = Settings(mcmc_steps=40, mcmc_step=3.0, drift=0.0, image_fraction=0.0)
-    cam = camera_from_dict(SPEC_CAMERA)
-    frames = jnp.full((1, 480, 640), 0x808080, jnp.uint32)
-    elbow = SHOULDER + [0.0, 0.0, -300.0]
-    pose = np.stack([SHOULDER, elbow, elbow + [250.0, 0, 0]])
-    model = _model(s, frames, [cam], pose)
-    current = jnp.asarray(pose, jnp.float32)
-    dyn = model.init_dynamics(current)
-    n = 2000
-    means = jnp.broadcast_to(current[2], (n, 3))
-    move = jax.jit(
-        lambda key, x: model.move(key, 2, x, means, None, jnp.ones(()), current, dyn, frames)
-    )
-    x, rate = move(jax.random.PRNGKey(0), means)
-    assert 0.3 < float(rate) <= 1.0
-    d = np.asarray(x) - pose[2]
-    normal = (pose[2] - pose[1]) / 250.0
-    tangent = d - np.outer(d @ normal, normal)
-    variance = s.sigma[0]
-    # The tangent plane at the wrist is spanned by world y and z here.
-    for axis in (1, 2):
-        assert np.var(tangent[:, axis]) == pytest.approx(variance, rel=0.12)
-        assert abs(np.mean(tangent[:, axis])) < 4 * np.sqrt(variance / n) + 0.05
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(x) - pose[1], axis=1), 250.0, rtol=1e-4)
-
-
 def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
     """Every setting at its default but the term table, the seed's: the options' code paths
     are the same with any table, and the default table's gradients (finite, raising the soft
-    likelihood) and MCMC moves are tested above. With the default table this program took
+    likelihood) are tested above. With the default table this program took
     77 s to compile, with the seed's 42 s."""
     videos, cams, truth = rendered_views(6, seed=5, views=2)
     seq = hjm.Sequence.from_arrays(videos, cams, truth[0], truth=truth)
     s = Settings(
         terms=SEED_TERMS,
         refine_steps=2,
-        refine_shift=True,
-        mcmc_steps=1,
-        view_weighting="discrimination",
+        layers=2,
+        image_fraction=0.25,
+        view_weighting="none",
     )
     first = hjm.track(seq, particles=16, settings=s, seed=0)
     assert np.all(np.isfinite(first.joints))
@@ -237,10 +206,9 @@ def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
     [
         dict(view_weighting="all"),
         dict(refine_steps=-1),
-        dict(mcmc_steps=-1),
         dict(refine_rate=0.0),
         dict(refine_decay=1.5),
-        dict(mcmc_step=0.0),
+        dict(view_weighting="discrimination"),
     ],
 )
 def test_bad_refinement_settings_are_refused(change):

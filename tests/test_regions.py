@@ -44,19 +44,12 @@ def test_disc_samples_are_the_grid_points_within_the_radius():
     assert np.all(d[np.asarray(w) > 0] <= r + 1e-4)
 
 
-def test_beyond_lies_past_the_child_and_bands_beside_the_limb():
+def test_beyond_lies_past_the_child():
     xs, ys, w = likelihood.beyond_region(S, UV, WIDTH)
     along, across, length = _frame((xs, ys), None, None)
     lo, hi = length + 0.5 * WIDTH, length + (0.5 + S.beyond) * WIDTH
     assert np.all((along > lo - 1e-3) & (along < hi + 1e-3))
     assert np.all(np.abs(across) <= 0.5 * S.limb_fill * WIDTH + 1e-3)
-    xs, ys, w = likelihood.bands_region(S, UV, WIDTH)
-    along, across, length = _frame((xs, ys), None, None)
-    inner = (0.5 + S.band_gap) * WIDTH
-    outer = (0.5 + S.band_gap + S.band_width) * WIDTH
-    assert np.all((np.abs(across) >= inner - 1e-3) & (np.abs(across) <= outer + 1e-3))
-    assert np.all((along >= 0.1 * length - 1e-3) & (along <= 0.9 * length + 1e-3))
-    assert np.sum(across > 0) == np.sum(across < 0)  # both sides, equally
 
 
 def test_flexion_prior_matches_numpy():
@@ -279,11 +272,11 @@ def test_edge_score_is_the_contrast_across_the_sides_and_peaks_on_the_outline():
     assert score(166.0) < 0.7 * score(160.0)
 
 
-def test_region_widths_follow_depth_with_several_views_by_default_and_one_view_on_request():
+def test_region_widths_follow_depth_with_several_views_and_not_with_one():
     """A limb carried from 3 m to 2 m (a body walking towards the camera) looks 1.5 times as
     wide: the regions' widths are frame 0's times z0 / z (z the mean depth of the region's
-    joints, computed here in NumPy) with several views at the defaults, and with one view
-    only with `width_with_depth`; the seed's filter keeps frame 0's."""
+    joints, computed here in NumPy) with several views at the defaults, never with one view
+    (its depth is its weakest guess); the seed's filter keeps frame 0's."""
     cam = _bar_camera()
     pose0 = np.array([[0.0, -300.0, 3000.0], [0.0, 0.0, 3100.0], [0.0, 300.0, 3200.0]])
     pose = pose0 - [0.0, 0.0, 1000.0]
@@ -304,9 +297,6 @@ def test_region_widths_follow_depth_with_several_views_by_default_and_one_view_o
     assert followed == pytest.approx([23.805, 16.0], abs=0.001)  # 1.49 and 1.45 times wider
     np.testing.assert_allclose(widths(S, 3), np.tile(followed, (3, 1)), rtol=1e-5)
     np.testing.assert_allclose(widths(S, 1), w0[None], rtol=1e-6)
-    np.testing.assert_allclose(
-        widths(S._replace(width_with_depth=True), 1), followed[None], rtol=1e-5
-    )
     np.testing.assert_allclose(widths(hjm.Settings.paper(), 3), np.tile(w0, (3, 1)), rtol=1e-6)
     no_views = S._replace(width_with_depth_views=False)
     np.testing.assert_allclose(widths(no_views, 3), np.tile(w0, (3, 1)), rtol=1e-6)

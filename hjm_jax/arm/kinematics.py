@@ -29,12 +29,3 @@ def sphere_project(
     """
     d, inv_norm = _direction(point - centre)
     return centre + d * (radius * inv_norm)
-
-
-def tangent(
-    point: Float[Array, " 3"], centre: Float[Array, " 3"], vector: Float[Array, " 3"]
-) -> Float[Array, " 3"]:
-    """`vector`'s part in the tangent plane at `point` of the sphere around `centre`."""
-    d, inv_norm = _direction(point - centre)
-    n = d * inv_norm
-    return vector - jnp.dot(vector, n) * n

@@ -24,7 +24,7 @@ from hjm_jax.arm import appearance
 from hjm_jax.arm.projection import project
 from hjm_jax.data.calibration import Camera
 from hjm_jax.joints import Chain
-from hjm_jax.settings import BACKGROUND, REGION_JOINTS, Settings, Term
+from hjm_jax.settings import REGION_JOINTS, Settings, Term
 
 # References are sampled this many times more densely (per direction) than particles' regions.
 REFERENCE_DENSITY = 3
@@ -102,27 +102,6 @@ def beyond_region(settings: Settings, uv, width, density: int = 1) -> Points:
     )
 
 
-def bands_region(settings: Settings, uv, width, density: int = 1) -> Points:
-    """Two bands just outside the limb's long sides, along its middle: they should differ
-    from the limb (its surroundings), which pins the limb across its axis."""
-    along, normal = _direction(uv)
-    d = uv[1] - uv[0]
-    a, b = uv[0] + 0.1 * d, uv[0] + 0.9 * d
-    offset = (0.5 + settings.band_gap + 0.5 * settings.band_width) * width * normal
-    pts = []
-    for side in (-1.0, 1.0):
-        pts.append(
-            appearance.rectangle_points(
-                a + side * offset,
-                b + side * offset,
-                height=settings.band_width * width,
-                n_along=settings.samples_along * density,
-                n_across=max(settings.samples_across // 2, 1) * density,
-            )
-        )
-    return tuple(jnp.concatenate([p[i] for p in pts]) for i in range(3))
-
-
 def template_region(settings: Settings, uv, width, density: int = 1) -> Points:
     """A square around the joint, `template_scale` limb widths on a side, compared sample
     by sample with frame 0 (a spatial template, not a histogram): around the shoulder it
@@ -160,7 +139,6 @@ REGIONS = {
     "limb": limb_region,
     "disc": disc_region,
     "beyond": beyond_region,
-    "bands": bands_region,
     "template": template_region,
     "edges": None,  # scored by `edge_scores`, not sampled into a region
 }
@@ -213,11 +191,7 @@ class Table(NamedTuple):
 
     terms: tuple[Term, ...]
     references: tuple[Term, ...]  # the distinct reference regions, sampled at frame 0
-    reference_of: tuple[int, ...]  # per term, its index in `references` (-1: the background)
-
-    @property
-    def uses_background(self) -> bool:
-        return any(i < 0 for i in self.reference_of)
+    reference_of: tuple[int, ...]  # per term, its index in `references`
 
     def of_factor(self, arm_joint: int) -> tuple[int, ...]:
         """Indices of the terms in the HJM factor of `arm_joint`."""
@@ -232,9 +206,6 @@ def term_table(settings: Settings, chain: Chain) -> Table:
     references: list[Term] = []
     reference_of = []
     for t in terms:
-        if t.reference == BACKGROUND:
-            reference_of.append(-1)
-            continue
         ref = by_name[t.reference] if t.reference else t
         if ref not in references:
             references.append(ref)
@@ -312,12 +283,11 @@ def region_widths(
 ) -> Float[Array, "views terms"]:
     """The limb width (px) that sizes each term's region in each view: the seed's ArmHeight
     without a geometry; else the frame-0 width, times z0 / z of the region's joints (a limb
-    nearer the camera looks wider) with several views and `width_with_depth_views`, or
-    `width_with_depth`."""
+    nearer the camera looks wider) with several views and `width_with_depth_views`."""
     num_views = cameras.R.shape[0]
     if geometry is None:
         return jnp.full((num_views, len(terms)), settings.arm_height, jnp.float32)
-    follow = settings.width_with_depth or (num_views > 1 and settings.width_with_depth_views)
+    follow = num_views > 1 and settings.width_with_depth_views
     z = depths(cameras, pose) if follow else None
     cols = []
     for t in terms:
@@ -330,13 +300,9 @@ def region_widths(
     return jnp.stack(cols, axis=1)
 
 
-def _histograms(
-    settings, frames, cameras, terms, pose, density, geometry, kind=None, background=None
-):
+def _histograms(settings, frames, cameras, terms, pose, density, geometry, kind=None):
     """(T, V, cells) histograms of the terms' regions for one arm pose, and (T, V)
-    visibility (every joint of the region in front of the camera). With `background`, also
-    the same regions' histograms there, both over the samples where the background model is
-    known (`KNOWN`)."""
+    visibility (every joint of the region in front of the camera)."""
     uv, visible = project_pose(cameras, pose)
     kind = kind or settings.histogram
     widths = region_widths(settings, terms, cameras, pose, geometry)
@@ -344,12 +310,6 @@ def _histograms(
     sizes = view_sizes(cameras)
     seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
     shape = (len(terms), uv.shape[0], -1)
-    if background is not None:
-        words = appearance.region_words(background, sizes, views, xs, ys)
-        ws = jnp.where((words & KNOWN) == KNOWN, ws, 0.0)
-        bg = _region_histograms(settings, background, sizes, views, xs, ys, ws, kind)
-        fg = _region_histograms(settings, frames, sizes, views, xs, ys, ws, kind)
-        return fg.reshape(shape), bg.reshape(shape), seen
     hist = _region_histograms(settings, frames, sizes, views, xs, ys, ws, kind)
     return hist.reshape(shape), seen
 
@@ -450,54 +410,6 @@ def reference_histograms(
     return jnp.stack(rows, axis=1)
 
 
-# The background model marks the pixels it has seen free of the arm in the packed words' top
-# byte (which no histogram reads); samples elsewhere count in neither histogram of a term
-# against it.
-KNOWN = np.uint32(0xFF000000)
-COLOUR = np.uint32(0x00FFFFFF)
-
-
-def initial_background(
-    settings: Settings,
-    frames: UInt32[Array, "views height width"],
-    cameras: Camera,
-    pose: Float[Array, "3 3"],
-    geometry: Geometry,
-) -> UInt32[Array, "views height width"]:
-    """Frame 0 as the background model, unknown where the arm is (it hides what is behind)."""
-    return refresh_background(settings, frames & COLOUR, frames, cameras, pose, geometry)
-
-
-def arm_mask(
-    uv: Float[Array, "3 2"], margin: Float[Array, ""], height: int, width: int
-) -> Float[Array, "height width"]:
-    """Pixels within `margin` of the arm's projected bones (shoulder-elbow-wrist)."""
-    ys, xs = jnp.mgrid[0:height, 0:width].astype(jnp.float32)
-    near = jnp.zeros((height, width), bool)
-    for a, b in ((uv[0], uv[1]), (uv[1], uv[2])):
-        d = b - a
-        t = jnp.clip(((xs - a[0]) * d[0] + (ys - a[1]) * d[1]) / (jnp.sum(d * d) + 1e-6), 0, 1)
-        ex, ey = xs - (a[0] + t * d[0]), ys - (a[1] + t * d[1])
-        near = near | (ex * ex + ey * ey <= margin * margin)
-    return near
-
-
-def refresh_background(
-    settings: Settings,
-    background: UInt32[Array, "views height width"],
-    frames: UInt32[Array, "views height width"],
-    cameras: Camera,
-    pose: Float[Array, "3 3"],
-    geometry: Geometry,
-) -> UInt32[Array, "views height width"]:
-    """The background model with this frame's pixels wherever the estimated arm is not."""
-    uv, _ = project_pose(cameras, pose)
-    margin = settings.background_margin * jnp.max(geometry.widths, axis=1) + 4.0
-    _, height, width = frames.shape
-    near = jax.vmap(lambda p, m: arm_mask(p, m, height, width))(uv, margin)
-    return jnp.where(near, background, frames | KNOWN)
-
-
 def measure_widths(
     settings: Settings,
     frames: UInt32[Array, "views height width"],
@@ -578,7 +490,7 @@ def term_scores(
 ) -> Float[Array, " terms"]:
     """Per term of `which`: the view-weighted sum of its similarities (0 in a view where the
     region's joints are not visible), or a prior's penalty, for one arm pose; the other
-    arguments as `view_scores`' (kind, geometry, background, template references)."""
+    arguments as `view_scores`' (kind, geometry, template references)."""
     per_view = view_scores(
         settings, table, which, frames, cameras, references, pose, *rest, **named
     )
@@ -595,15 +507,12 @@ def view_scores(
     pose: Float[Array, "3 3"],
     kind: str | None = None,
     geometry: Geometry | None = None,
-    background: UInt32[Array, "views height width"] | None = None,
     template_references: Float[Array, "views references samples 4"] | None = None,
 ) -> Float[Array, "terms views"]:
     """Per term of `which` and view: its similarity there (0 where the region's joints are not
-    visible); a prior's penalty, which no view sees, in every column. A term against the
-    background compares its region in `frames` with the same region in `background`."""
+    visible); a prior's penalty, which no view sees, in every column."""
     histogram = [i for i in which if table.terms[i].region in HISTOGRAM_REGIONS]
-    image = [i for i in histogram if table.reference_of[i] >= 0]
-    against = [i for i in histogram if table.reference_of[i] < 0]
+    image = histogram
     templates = [i for i in which if table.terms[i].region in TEMPLATES]
     edges = [i for i in which if table.terms[i].region in EDGES]
     num_views = cameras.R.shape[0]
@@ -626,13 +535,6 @@ def view_scores(
         refs = jnp.swapaxes(references[:, np.asarray([table.reference_of[i] for i in image])], 0, 1)
         sim = jnp.where(seen, appearance.bhattacharyya(hist, refs), 0.0)
         out.update(zip(image, sim, strict=True))
-    if against:
-        terms = tuple(table.terms[i] for i in against)
-        hist, bg, seen = _histograms(
-            settings, frames, cameras, terms, pose, 1, geometry, kind, background
-        )
-        sim = jnp.where(seen, appearance.bhattacharyya(hist, bg), 0.0)
-        out.update(zip(against, sim, strict=True))
     for i in which:
         if i not in out:
             prior = PRIORS[table.terms[i].region](settings, pose)
@@ -654,7 +556,7 @@ def reduce_views(
 
 
 # Regions drawn along a limb: a view that sees the limb end-on sees little of them.
-ALONG_LIMB = ("limb", "beyond", "bands", "edges")
+ALONG_LIMB = ("limb", "beyond", "edges")
 
 
 def view_visibility(
@@ -695,15 +597,6 @@ def view_visibility(
             share = share * jnp.clip(seen_px / jnp.maximum(side_on, 1e-6), 0.0, 1.0)
         rows.append(jnp.where(jnp.all(visible[:, joints], axis=1), share, 0.0))
     return jnp.stack(rows)
-
-
-def discrimination(per_view: Float[Array, "particles terms views"]) -> Float[Array, "terms views"]:
-    """How much each view's score of each term tells a frame's particles apart, relative to
-    the best view of the term: the spread (std) of its scores over the particles. A view
-    whose scores are flat (the limb hidden, or seen as a blob) adds the same to every
-    hypothesis' score and only noise to their differences."""
-    spread = jnp.std(per_view, axis=0)
-    return spread / jnp.maximum(jnp.max(spread, axis=-1, keepdims=True), 1e-6)
 
 
 def share_views(

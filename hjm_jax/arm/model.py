@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax import lax
-from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
+from jaxtyping import Array, Float, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import appearance, likelihood, seeding
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
-from hjm_jax.arm.kinematics import sphere_project, tangent
+from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
@@ -39,7 +39,6 @@ class Scene(NamedTuple):
         shoulder: (3,) the initial shoulder, the fixed root of `root="fixed"`.
         root_scale: (3, 3) square root of a tracked shoulder's proposal covariance.
         geometry: the limbs' apparent widths and depths at frame 0, which size the regions.
-        background: frame 0, where the background model starts (only when a term uses it).
         view_weights: (V,) each view's weight in the likelihood.
         gates: (V, T) a weight per view and term of the table: 1, but for a penalty against
             an image reference 1 - its score at frame 0's given pose (`penalty_gate`).
@@ -54,7 +53,6 @@ class Scene(NamedTuple):
     shoulder: Float[Array, " 3"]
     root_scale: Float[Array, "3 3"]
     geometry: likelihood.Geometry
-    background: Frames  # frame 0, the background model's start ((V, 1, 1) when unused)
     view_weights: Float[Array, " views"]
     gates: Float[Array, "views terms"]
     likelihood_scale: Float[Array, ""]
@@ -81,11 +79,6 @@ def make_scene(
     geometry = likelihood.Geometry(widths, likelihood.depths(cameras, pose))
     references = likelihood.reference_histograms(settings, table, frame0, cameras, pose, geometry)
     templates = likelihood.reference_templates(settings, table, frame0, cameras, pose, geometry)
-    background = (
-        likelihood.initial_background(settings, frame0, cameras, pose, geometry)
-        if table.uses_background
-        else jnp.zeros_like(frame0[:, :1, :1])
-    )
     return Scene(
         cameras=cameras,
         references=references,
@@ -94,10 +87,9 @@ def make_scene(
         shoulder=pose[0],
         root_scale=root_scale_tril(settings, cameras.R[0]),
         geometry=geometry,
-        background=background,
         view_weights=view_weights,
         gates=penalty_gates(
-            settings, table, frame0, cameras, references, pose, geometry, background, templates
+            settings, table, frame0, cameras, references, pose, geometry, templates
         ),
         likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
         lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
@@ -105,7 +97,7 @@ def make_scene(
 
 
 def penalty_gates(
-    settings, table, frame0, cameras, references, pose, geometry, background, templates
+    settings, table, frame0, cameras, references, pose, geometry, templates
 ) -> Float[Array, "views terms"]:
     """(V, T): 1 for every term but a penalty against an image reference, which gets 1 - its
     score at frame 0's given pose in that view. A penalty is a claim about this subject
@@ -134,7 +126,6 @@ def penalty_gates(
         pose,
         None,
         geometry,
-        background,
         templates,
     )
     return gates.at[:, np.asarray(gated)].set(jnp.clip(1.0 - scores, 0.0, 1.0).T)
@@ -156,13 +147,10 @@ def root_scale_tril(
 
 
 class ArmState(NamedTuple):
-    """What the arm model carries from frame to frame: the velocity model, the background
-    model with the frames since its last refresh, and the reference histograms (the
-    scene's, drifting when `Settings.drift` > 0)."""
+    """What the arm model carries from frame to frame: the velocity model, and the reference
+    histograms and templates (the scene's, drifting when `Settings.drift` > 0)."""
 
     velocity: VelocityState
-    background: Frames
-    age: Int[Array, ""]
     references: Float[Array, "views references cells"]
     templates: Float[Array, "views references samples 4"]
 
@@ -188,32 +176,17 @@ class ArmModel:
     def init_dynamics(self, estimates: Float[Array, "joints 3"]) -> ArmState:
         return ArmState(
             init_velocity(estimates, self.settings.ar_history),
-            self.scene.background,
-            jnp.zeros((), jnp.int32),
             self.scene.references,
             self.scene.templates,
         )
 
     def update_dynamics(self, state: ArmState, estimates, lost, obs) -> ArmState:
         velocity = self._update_velocity(state.velocity, estimates, lost)
-        state = state._replace(
+        return ArmState(
             velocity=velocity,
             references=self._drift(state.references, estimates, lost, obs),
             templates=self._drift_templates(state.templates, velocity, estimates, lost, obs),
         )
-        if not self.table.uses_background:
-            return state
-        age = state.age + 1
-        refresh = age >= self.settings.background_every
-        pose = self._arm_pose(estimates)
-        background = lax.cond(
-            refresh,
-            lambda: likelihood.refresh_background(
-                self.settings, state.background, obs, self.scene.cameras, pose, self.scene.geometry
-            ),
-            lambda: state.background,
-        )
-        return state._replace(background=background, age=jnp.where(refresh, 0, age))
 
     def _drift(self, references, estimates, lost, obs):
         """Appearance drift (Nummiaro et al. 2002): each reference region's histogram at this
@@ -438,7 +411,6 @@ class ArmModel:
             pose,
             kind,
             s.geometry,
-            state.background,
             state.templates,
         )
 
@@ -463,10 +435,9 @@ class ArmModel:
         centre = self._arm_pose(current)[parent]
         return centre, self.scene.bones[arm_joint - 1]
 
-    def view_weights(self, which, pose, per_view=None):
+    def view_weights(self, which, pose):
         """(T, V) weights of the factor's terms in every view at `pose` (`view_weighting`),
-        from the sequence's view weights; with `per_view` (P, T, V) particle scores, also by
-        how much each view tells the particles apart."""
+        from the sequence's view weights."""
         s, scene = self.settings, self.scene
         if s.view_weighting == "none":
             return self._gated(which, scene.view_weights)
@@ -474,8 +445,6 @@ class ArmModel:
         seen = likelihood.view_visibility(
             s, terms, scene.cameras, pose, scene.geometry, scene.bones
         )
-        if s.view_weighting == "discrimination" and per_view is not None:
-            seen = seen * likelihood.discrimination(per_view)
         return self._gated(which, likelihood.share_views(scene.view_weights, seen))
 
     def score(self, j, x, current, dynamics, obs) -> Scored:
@@ -487,7 +456,7 @@ class ArmModel:
 
         scores = jax.vmap(per_view)(x)
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, dynamics, reach)
-        weights = self.view_weights(which, centre, scores)
+        weights = self.view_weights(which, centre)
         terms = tuple(self.table.terms[i] for i in which)
         return self._fold(which, likelihood.reduce_views(terms, scores, weights), weights)
 
@@ -530,7 +499,7 @@ class ArmModel:
         return sphere_project(point, centre, self.scene.bones[arm_joint - 1])
 
     def _soft_objective(self, j, at, current, dynamics, obs):
-        """What refinement and the MCMC moves climb: joint j's soft log-likelihood with the
+        """What refinement climbs: joint j's soft log-likelihood with the
         views weighted at `at`, and the joint's (centre, radius) sphere (None: the root)."""
         arm_joint, which, reach = self._factor(j)
         weights = self.view_weights(which, self._pose_for(arm_joint, at, current, dynamics, reach))
@@ -568,58 +537,6 @@ class ArmModel:
         init = (estimate, optimiser.init(estimate), estimate, jnp.asarray(jnp.inf, estimate.dtype))
         last, _, best, best_loss = lax.fori_loop(0, s.refine_steps, step, init)
         return jnp.where(loss(last) < best_loss, last, best)
-
-    def move(self, key, j, x, means, parent_now, spread, current, dynamics, obs):
-        """Resample-move's moves (`mcmc_steps`): Metropolis-adjusted Langevin steps of the
-        joint's particles (each with its own predicted mean `means`, the extended target of
-        resample-move) towards the soft-histogram likelihood times the dynamics prior, in
-        the tangent plane of the bone-length sphere (a proper MH correction there: the
-        sphere's curvature over a step of a few mm is neglected). Returns the particles and
-        the mean acceptance rate."""
-        s = self.settings
-        ll, sphere = self._soft_objective(j, jnp.mean(x, axis=0), current, dynamics, obs)
-        scale = spread * self.noise_tril(j, dynamics)
-        if sphere is not None:
-            centre, radius = sphere
-            means = jax.vmap(sphere_project, in_axes=(0, None, None))(means, centre, radius)
-
-        def log_target(point, mean):
-            z = jnp.linalg.solve(scale, point - mean)
-            return ll(point) - 0.5 * jnp.sum(z * z)
-
-        grad_target = jax.vmap(jax.value_and_grad(log_target))
-        eps = jnp.asarray(s.mcmc_step, x.dtype)
-
-        def flat(point, vector):
-            return vector if sphere is None else tangent(point, sphere[0], vector)
-
-        def log_q(to, frm, g_frm):
-            d = to - frm - 0.5 * eps * eps * jax.vmap(flat)(frm, g_frm)
-            return -0.5 * jnp.sum(d * d, axis=-1) / (eps * eps)
-
-        def one(carry, step_key):
-            x, value, grad, accepted = carry
-            noise_key, accept_key = jax.random.split(step_key)
-            noise = jax.random.normal(noise_key, x.shape, x.dtype)
-            drift = 0.5 * eps * eps * jax.vmap(flat)(x, grad)
-            proposal = x + drift + eps * jax.vmap(flat)(x, noise)
-            if sphere is not None:
-                proposal = jax.vmap(sphere_project, in_axes=(0, None, None))(proposal, *sphere)
-            new_value, new_grad = grad_target(proposal, means)
-            log_ratio = new_value - value + log_q(x, proposal, new_grad) - log_q(proposal, x, grad)
-            log_ratio = jnp.where(jnp.isfinite(log_ratio), log_ratio, -jnp.inf)
-            u = jax.random.uniform(accept_key, value.shape, x.dtype)
-            take = jnp.log(u) < log_ratio
-            x = jnp.where(take[:, None], proposal, x)
-            value = jnp.where(take, new_value, value)
-            grad = jnp.where(take[:, None], new_grad, grad)
-            return (x, value, grad, accepted + jnp.mean(take.astype(x.dtype))), None
-
-        value, grad = grad_target(x, means)
-        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
-        keys = jax.random.split(key, s.mcmc_steps)
-        (x, _, _, accepted), _ = lax.scan(one, (x, value, grad, jnp.zeros((), x.dtype)), keys)
-        return x, accepted / s.mcmc_steps
 
 
 def _unit_length(updates, params=None):

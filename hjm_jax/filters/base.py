@@ -82,13 +82,6 @@ class ChainModel(Protocol):
     def refine(self, j: int, estimate, current, dynamics, obs) -> Array:
         """A step after the estimate that sees the frame (identity when off)."""
 
-    def move(
-        self, key: PRNGKeyArray, j: int, x, means, parent_now, spread, current, dynamics, obs
-    ) -> tuple[Array, Float[Array, ""]]:
-        """An MCMC kernel on joint j's equally weighted particles that leaves its posterior
-        invariant (each particle's predicted mean `means` is its ancestor's); the particles
-        and the acceptance rate. Used by the HJM filter with `moves`."""
-
 
 class FilterState(NamedTuple):
     """Carried by the scan. HJM: particles (K, N, D); naive: (N^K, K, D).

@@ -36,8 +36,6 @@ def make_hjm_filter(
     layers: int = 1,
     layer_shrink: float = 0.5,
     layer_ess: float = 0.5,
-    moves: bool = False,
-    shift: bool = False,
 ) -> Filter:
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
@@ -51,10 +49,6 @@ def make_hjm_filter(
     tempering chooses it), resample them and perturb them again with noise shrunk by
     `layer_shrink` per round; the last round weights by p itself.
 
-    With `moves` each joint's weighted particles are then resampled and moved by the model's
-    MCMC kernel (`model.move`, resample-move: the moves leave the posterior invariant, so
-    the weights stay uniform). With `shift` the particles follow the joint's refined estimate
-    (`model.refine`) by the same displacement.
     """
     parents = model.parents
     num_joints = len(parents)
@@ -116,7 +110,7 @@ def make_hjm_filter(
                 parent_now = jnp.broadcast_to(current[parent], x.shape)
             else:
                 parent_prev = parent_now = None
-            x = means = model.predict(j, x, parent_prev, parent_now, state.dynamics)
+            x = model.predict(j, x, parent_prev, parent_now, state.dynamics)
             # One layer keeps the seed's key stream: its tracks are unchanged by annealing's code.
             layer_keys = (
                 [propose_key] if layers == 1 else jnp.asarray(jax.random.split(propose_key, layers))
@@ -133,25 +127,8 @@ def make_hjm_filter(
             ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
             logw, log_ev, ess_j = reweight(base, ll + correction)
             logw = trusted_weights(lost_j, base, logw)
-            if moves:
-                select_key, move_key = jax.random.split(jax.random.fold_in(keys[j], 2))
-                both, logw = resample_particles(
-                    select_key,
-                    jnp.concatenate([x, means], axis=-1),
-                    logw,
-                    resampler=resampler,
-                    threshold=float("inf"),
-                )
-                x, means = jnp.split(both, 2, axis=-1)
-                spread_j = state.spread[j]
-                x, _ = model.move(
-                    move_key, j, x, means, parent_now, spread_j, current, state.dynamics, obs
-                )
             est = model.estimate(j, logw, x, current[parent] if parent >= 0 else None)
-            refined = model.refine(j, est, current, state.dynamics, obs)
-            if shift:
-                x = x + (refined - est)
-            est = refined
+            est = model.refine(j, est, current, state.dynamics, obs)
             current = current.at[j].set(est)
             for out, value in zip(
                 (particles, log_weights, ess, log_evidence, best_ll, best_sim, lost),

@@ -23,7 +23,7 @@ from hjm_jax.tracking.options import resolve
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "chain"))
-def _frame_scores(frame, poses, background, scene, *, settings, chain):
+def _frame_scores(frame, poses, scene, *, settings, chain):
     table = likelihood.term_table(settings, chain)
     which = tuple(range(len(table.terms)))
 
@@ -39,18 +39,10 @@ def _frame_scores(frame, poses, background, scene, *, settings, chain):
             pose,
             None,
             scene.geometry,
-            background,
             scene.templates,
         )
 
     return jax.vmap(one)(poses)
-
-
-@functools.partial(jax.jit, static_argnames=("settings",))
-def _refresh(background, frame, pose, scene, *, settings):
-    return likelihood.refresh_background(
-        settings, background, frame, scene.cameras, pose, scene.geometry
-    )
 
 
 def term_scores(
@@ -58,12 +50,10 @@ def term_scores(
     poses: dict[str, np.ndarray],
     settings: Settings | None = None,
     root: str = "tracked",
-    background_from: str = "estimate",
 ) -> tuple[tuple[str, ...], dict[str, np.ndarray]]:
     """Each term's score (its similarity summed over views, or a penalty) at every frame of
     each named pose sequence (T, 3, 3) mm, with references from frame 0 and `seq.init`, as
-    the filter computes them. The background model is refreshed as the filter refreshes it,
-    from the poses named `background_from` (the tracker's estimate). Views are summed by
+    the filter computes them. Views are summed by
     the sequence's view weights, before the filter's visibility weighting and penalty gates;
     the shoulder template is frame 0's (with one view the filter's follows a travelling
     body: `Settings.template_drift`).
@@ -87,23 +77,12 @@ def term_scores(
         options.settings.traced(),
         static=programs.Static(settings, options.method, chain, options.particles),
     )
-    refresh_from = arr[names.index(background_from)] if background_from in names else None
-    background, age, out = scene.background, 0, []
+    out = []
     for t, (_, frame) in enumerate([(1, first), *chunks]):
-        frame = jnp.asarray(frame[0])
-        out.append(
-            np.asarray(
-                _frame_scores(frame, arr[:, t], background, scene, settings=settings, chain=chain)
-            )
+        scores = _frame_scores(
+            jnp.asarray(frame[0]), arr[:, t], scene, settings=settings, chain=chain
         )
-        age += 1
-        if (
-            refresh_from is not None
-            and age >= settings.background_every
-            and background.size > len(cams.R)
-        ):
-            background = _refresh(background, frame, refresh_from[t], scene, settings=settings)
-            age = 0
+        out.append(np.asarray(scores))
     scores = np.stack(out, axis=1)
     table = likelihood.term_table(settings, chain)
     return tuple(t.name for t in table.terms), {n: scores[i] for i, n in enumerate(names)}

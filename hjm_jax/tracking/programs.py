@@ -47,8 +47,6 @@ def make_filter(scene: Scene, static: Static) -> Filter:
             layers=s.layers,
             layer_shrink=s.layer_shrink,
             layer_ess=s.layer_ess,
-            moves=s.mcmc_steps > 0,
-            shift=s.refine_shift and s.refine_steps > 0,
             **common,
         )
     n = static.num_particles ** len(static.chain.tracked)
