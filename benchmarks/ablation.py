@@ -27,7 +27,7 @@ from hjm_jax.settings import SEED_TERMS, TERMS
 
 
 def _with(settings, *names):
-    return settings._replace(terms=settings.terms + tuple(TERMS[n] for n in names))
+    return settings.replace(terms=settings.likelihood.terms + tuple(TERMS[n] for n in names))
 
 
 def configurations() -> dict[str, hjm.Settings]:
@@ -37,36 +37,38 @@ def configurations() -> dict[str, hjm.Settings]:
     default = hjm.Settings()
     seed_forearm = SEED_TERMS[2]
     out = {"paper": paper}
-    out["+mode estimate"] = paper._replace(estimator="mode")
-    out["+measured width"] = paper._replace(measure_width=True, limb_fill=default.limb_fill)
-    out["+shoulder_template"] = _with(suite.without_terms(paper, "shoulder_patch"), "shoulder_template")
-    out["+forearm in the elbow's factor"] = paper._replace(
-        terms=tuple(TERMS["forearm"] if t == seed_forearm else t for t in paper.terms)
+    out["+mode estimate"] = paper.replace(estimator="mode")
+    out["+measured width"] = paper.replace(measure_width=True, limb_fill=default.regions.limb_fill)
+    out["+shoulder_template"] = _with(
+        suite.without_terms(paper, "shoulder_patch"), "shoulder_template"
+    )
+    out["+forearm in the elbow's factor"] = paper.replace(
+        terms=tuple(TERMS["forearm"] if t == seed_forearm else t for t in paper.likelihood.terms)
     )
     for name in ("elbow_disc", "hand_disc", "forearm_beyond", "flexion"):
         out[f"+{name}"] = _with(paper, name)
-    out["+hand_disc +image proposals"] = _with(paper, "hand_disc")._replace(image_fraction=0.25)
-    out["+3 annealed layers"] = paper._replace(layers=3)
+    out["+hand_disc +image proposals"] = _with(paper, "hand_disc").replace(image_fraction=0.25)
+    out["+3 annealed layers"] = paper.replace(layers=3)
     out["default"] = default
-    out["-mode estimate"] = default._replace(estimator="mean")
-    out["-measured width"] = default._replace(measure_width=False, limb_fill=1.0)
-    out["-template drift"] = default._replace(template_drift=0.0)
-    out["-penalty gate"] = default._replace(penalty_gate=False)
-    out["default +image proposals"] = default._replace(image_fraction=0.25)
-    for t in default.terms:
+    out["-mode estimate"] = default.replace(estimator="mean")
+    out["-measured width"] = default.replace(measure_width=False, limb_fill=1.0)
+    out["-template drift"] = default.replace(template_drift=0.0)
+    out["-penalty gate"] = default.replace(penalty_gate=False)
+    out["default +image proposals"] = default.replace(image_fraction=0.25)
+    for t in default.likelihood.terms:
         out[f"-{t.name}"] = suite.without_terms(default, t.name)
-    out["-forearm in the elbow's factor"] = default._replace(
-        terms=tuple(seed_forearm if t.name == "forearm" else t for t in default.terms)
+    out["-forearm in the elbow's factor"] = default.replace(
+        terms=tuple(seed_forearm if t.name == "forearm" else t for t in default.likelihood.terms)
     )
     out["default +shoulder_patch"] = _with(default, "shoulder_patch")
-    in_default = {t.name for t in default.terms}
+    in_default = {t.name for t in default.likelihood.terms}
     for name in ("upper_arm_edges",):
         if name not in in_default:
             out[f"default +{name}"] = _with(default, name)
-    out["-drift"] = default._replace(drift=0.0)
-    out["default, drift 0.1"] = default._replace(drift=0.1)
-    out["default +2 layers"] = default._replace(layers=2)
-    out["default +3 layers"] = default._replace(layers=3)
+    out["-drift"] = default.replace(drift=0.0)
+    out["default, drift 0.1"] = default.replace(drift=0.1)
+    out["default +2 layers"] = default.replace(layers=2)
+    out["default +3 layers"] = default.replace(layers=3)
     return out
 
 
@@ -75,8 +77,8 @@ def equal_time() -> dict[str, tuple[int, hjm.Settings]]:
     default = hjm.Settings()
     return {
         "N=200, 1 layer (default)": (200, default),
-        "N=100, 2 layers": (100, default._replace(layers=2)),
-        "N=70, 3 layers": (70, default._replace(layers=3)),
+        "N=100, 2 layers": (100, default.replace(layers=2)),
+        "N=70, 3 layers": (70, default.replace(layers=3)),
     }
 
 

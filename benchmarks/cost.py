@@ -28,11 +28,11 @@ _DEFAULT = hjm.Settings()
 CONFIGURATIONS = {
     "paper": hjm.Settings.paper(),
     "default": _DEFAULT,
-    "views summed": _DEFAULT._replace(view_weighting="none"),
-    "fixed proposal with image proposals (the former default)": _DEFAULT._replace(
+    "views summed": _DEFAULT.replace(view_weighting="none"),
+    "fixed proposal with image proposals (the former default)": _DEFAULT.replace(
         proposal="fixed", image_fraction=0.25
     ),
-    "refine 3 steps": _DEFAULT._replace(refine_steps=3),
+    "refine 3 steps": _DEFAULT.replace(refine_steps=3),
 }
 
 

@@ -37,10 +37,10 @@ def main(argv=None) -> None:
     settings = hjm.Settings.paper() if args.paper else hjm.Settings()
     for item in args.set:
         field, value = item.split("=", 1)
-        settings = settings._replace(**{field: ast.literal_eval(value)})
+        settings = settings.replace(**{field: ast.literal_eval(value)})
     paths = suite.from_arguments(args)
     by_class: dict[str, dict[str, list]] = {}
-    kinds = {t.name: t.kind for t in settings.terms}
+    kinds = {t.name: t.kind for t in settings.likelihood.terms}
     for path in paths:
         seq = hjm.load_sequence(path)
         track = hjm.track(seq, settings=settings)

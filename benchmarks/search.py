@@ -41,21 +41,21 @@ def configurations() -> dict[str, tuple[int, hjm.Settings]]:
     d = hjm.Settings()
     return {
         "default": (200, d),
-        "without template drift": (200, d._replace(template_drift=0.0)),
-        "without the penalty gate": (200, d._replace(penalty_gate=False)),
-        "without wide draws": (200, d._replace(wide_fraction=0.0)),
-        "wide draws 0.2": (200, d._replace(wide_fraction=0.2)),
+        "without template drift": (200, d.replace(template_drift=0.0)),
+        "without the penalty gate": (200, d.replace(penalty_gate=False)),
+        "without wide draws": (200, d.replace(wide_fraction=0.0)),
+        "wide draws 0.2": (200, d.replace(wide_fraction=0.2)),
         "without the upper arm's edges": (200, suite.without_terms(d, "upper_arm_edges")),
-        "regions at frame 0's size": (200, d._replace(width_with_depth_views=False)),
-        "fixed proposal": (200, d._replace(proposal="fixed")),
+        "regions at frame 0's size": (200, d.replace(width_with_depth_views=False)),
+        "fixed proposal": (200, d.replace(proposal="fixed")),
         "fixed proposal + image proposals 0.25 (an earlier default)": (
             200,
-            d._replace(proposal="fixed", image_fraction=0.25, template_drift=0.0),
+            d.replace(proposal="fixed", image_fraction=0.25, template_drift=0.0),
         ),
-        "image proposals 0.25": (200, d._replace(image_fraction=0.25)),
-        "image proposals 0.5": (200, d._replace(image_fraction=0.5)),
-        "2 layers": (200, d._replace(layers=2)),
-        "2 layers at N=100 (equal time)": (100, d._replace(layers=2)),
+        "image proposals 0.25": (200, d.replace(image_fraction=0.25)),
+        "image proposals 0.5": (200, d.replace(image_fraction=0.5)),
+        "2 layers": (200, d.replace(layers=2)),
+        "2 layers at N=100 (equal time)": (100, d.replace(layers=2)),
         "N=400 (twice the particles)": (400, d),
     }
 

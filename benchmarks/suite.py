@@ -131,8 +131,10 @@ def track_all(paths, settings, particles=200, seed=0, prepare=None) -> Timed:
 def without_terms(settings: hjm.Settings, *names: str) -> hjm.Settings:
     """Terms switched off (weight 0: still a reference for the terms that compare with it;
     the tracks are those of the table without them)."""
-    return settings._replace(
-        terms=tuple(t._replace(weight=0.0) if t.name in names else t for t in settings.terms)
+    return settings.replace(
+        terms=tuple(
+            t._replace(weight=0.0) if t.name in names else t for t in settings.likelihood.terms
+        )
     )
 
 

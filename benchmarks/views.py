@@ -30,16 +30,16 @@ def configurations() -> dict[str, hjm.Settings]:
     default = hjm.Settings()
     return {
         "default": default,
-        "views summed": default._replace(view_weighting="none"),
-        "refine 3": default._replace(refine_steps=3),
-        "refine 5": default._replace(refine_steps=5),
-        "views summed + refine 3": default._replace(view_weighting="none", refine_steps=3),
-        "motion proposal": default._replace(proposal="motion"),
-        "motion without image proposals": default._replace(proposal="motion", image_fraction=0.0),
-        "fixed proposal": default._replace(proposal="fixed"),
-        "2 layers": default._replace(layers=2),
-        "no image proposals": default._replace(image_fraction=0.0),
-        "regions at frame 0's size": default._replace(width_with_depth_views=False),
+        "views summed": default.replace(view_weighting="none"),
+        "refine 3": default.replace(refine_steps=3),
+        "refine 5": default.replace(refine_steps=5),
+        "views summed + refine 3": default.replace(view_weighting="none", refine_steps=3),
+        "motion proposal": default.replace(proposal="motion"),
+        "motion without image proposals": default.replace(proposal="motion", image_fraction=0.0),
+        "fixed proposal": default.replace(proposal="fixed"),
+        "2 layers": default.replace(layers=2),
+        "no image proposals": default.replace(image_fraction=0.0),
+        "regions at frame 0's size": default.replace(width_with_depth_views=False),
     }
 
 

@@ -13,7 +13,21 @@ from typing import Any
 from hjm_jax.data.calibration import Camera
 from hjm_jax.data.track import Track
 from hjm_jax.errors import InputError
-from hjm_jax.settings import Recovery, Settings, Term
+from hjm_jax.settings import (
+    Appearance,
+    Dynamics,
+    Estimator,
+    Histogram,
+    Likelihood,
+    Proposal,
+    Recovery,
+    Refinement,
+    Regions,
+    Resampling,
+    Search,
+    Settings,
+    Term,
+)
 
 __version__ = "0.1.0"
 
@@ -22,7 +36,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "Sequence": "hjm_jax.data.sequence",
     "load_sequence": "hjm_jax.data.sequence",
-    "load_camera": "hjm_jax.data.files",
+    "load_camera": "hjm_jax.data.camera_files",
     "evaluate": "hjm_jax.data.evaluation",
     "load_settings": "hjm_jax.settings_file",
     "track": "hjm_jax.tracking.api",
@@ -30,9 +44,19 @@ _LAZY = {
 }
 
 __all__ = [
+    "Appearance",
     "Camera",
+    "Dynamics",
+    "Estimator",
+    "Histogram",
     "InputError",
+    "Likelihood",
+    "Proposal",
     "Recovery",
+    "Refinement",
+    "Regions",
+    "Resampling",
+    "Search",
     "Sequence",
     "Settings",
     "Term",

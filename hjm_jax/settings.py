@@ -1,9 +1,17 @@
-"""One settings object for the filters: every knob, with the seed's values as defaults.
+"""The filters' settings, by component, with this project's measured defaults.
 
-`Settings` is a hashable NamedTuple. Most fields shape the compiled program (sample counts,
-histogram kind, the table of likelihood terms) and are static; the few in `TRACED` are
-plain numbers the program reads from the scene's arrays, so sequences that differ only in
-them share one compiled program and one batch.
+Each component is a small hashable NamedTuple read by the module it belongs to: `Dynamics`
+(eq. 8, the velocity model), `Proposal`, `Regions` (where the terms sample the image),
+`Histogram`, `Appearance` (references that follow the subject), `Likelihood` (the table of
+terms and its fold), `Search` (annealed layers), `Estimator`, `Refinement`, `Resampling`,
+`Recovery`. `Settings` only groups them. Most fields shape the compiled program and are
+static; the two in `TRACED` (`likelihood.scale`, `recovery.lost_similarity`) are numbers
+the program reads from the scene's arrays, so sequences that differ only in them share one
+compiled program and one batch.
+
+The settings files of earlier versions named every field flat (`bins = 6`,
+`likelihood_scale = 20.0`): `FLAT` maps those names to their component, and
+`Settings(bins=6)` and `settings.replace(bins=6)` take them too.
 
 The likelihood is a table of `Term`s: each names the region it samples, the arm joints the
 region is drawn between, the tracked joints whose factor it enters, its weight, and whether it
@@ -18,6 +26,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 from hjm_jax.errors import InputError
+from hjm_jax.filters.recovery import Recovery
 
 RESAMPLERS = ("systematic", "stratified", "multinomial")
 VELOCITY_MODELS = ("ar2", "constant", "none")
@@ -27,17 +36,38 @@ TERM_KINDS = ("similarity", "penalty")
 ESTIMATORS = ("mode", "mean")
 VIEW_WEIGHTINGS = ("none", "visibility")
 PROPOSALS = ("fixed", "motion")
-# Region samplers and priors (`hjm_jax.arm.likelihood`) and how many arm joints each reads.
-REGION_JOINTS = {
-    "patch": 1,
-    "limb": 2,
-    "disc": 1,
-    "beyond": 2,
-    "template": 1,
-    "edges": 2,
-    "flexion": 3,
+
+
+class RegionKind(NamedTuple):
+    """What a region kind is, apart from its sampler (`hjm_jax.arm.regions.SAMPLERS`).
+
+    Attributes:
+        arity: how many arm joints it is drawn from.
+        compare: how its samples are scored: "histogram" (Bhattacharyya with a reference
+            histogram), "template" (sample by sample with frame 0), "edges" (colour contrast
+            across a limb's sides: no reference) or "prior" (a penalty on the pose itself,
+            no image).
+        along_limb: drawn along a limb, so a view that sees the limb end-on sees little of it.
+    """
+
+    arity: int
+    compare: str
+    along_limb: bool = False
+
+
+# Every region kind by name: adding one is an entry here and its sampler.
+REGION_KINDS = {
+    "patch": RegionKind(1, "histogram"),
+    "limb": RegionKind(2, "histogram", along_limb=True),
+    "disc": RegionKind(1, "histogram"),
+    "beyond": RegionKind(2, "histogram", along_limb=True),
+    "template": RegionKind(1, "template"),
+    "edges": RegionKind(2, "edges", along_limb=True),
+    "flexion": RegionKind(3, "prior"),
 }
-PRIOR_REGIONS = ("flexion",)
+COMPARES = ("histogram", "template", "edges", "prior")
+REGION_JOINTS = {name: kind.arity for name, kind in REGION_KINDS.items()}
+PRIOR_REGIONS = tuple(name for name, kind in REGION_KINDS.items() if kind.compare == "prior")
 # Arm joints, in SPEC's order: the seed's j0, j1, j2.
 SHOULDER, ELBOW, WRIST = 0, 1, 2
 
@@ -83,8 +113,8 @@ SEED_TERMS = (
 )
 
 # Every built-in term by name: the seed's, and the additions for real footage. Each is
-# switchable (leave it out of `Settings.terms`); weights and factors were set by measurement
-# (benchmarks/ablation.py, README). The forearm enters the elbow's factor too: an elbow
+# switchable (leave it out of `Likelihood.terms`); weights and factors were set by measurement
+# (benchmarks/ablation.py, docs/records). The forearm enters the elbow's factor too: an elbow
 # hypothesis carries the wrist with it, and the forearm (not the upper arm against a torso of
 # the same cloth) is what tells elbows apart.
 TERMS = {
@@ -96,8 +126,8 @@ TERMS = {
         Term("elbow_disc", "disc", (ELBOW,), factors=(ELBOW,), weight=0.5),
         Term("hand_disc", "disc", (WRIST,), factors=(WRIST,), weight=0.5),
         # Half the discs' weight: a hand as bare as the forearm makes the penalty fire at the
-        # true wrist too (gated by frame 0, `Settings.penalty_gate`, but not to nothing), and
-        # at 0.5 it outweighed the hand disc there (measured over weights 0-0.5: README).
+        # true wrist too (gated by frame 0, `Likelihood.penalty_gate`, but not to nothing)
+        # (docs/records/2026-12-16-penalty-beyond-the-wrist.md).
         Term(
             "forearm_beyond",
             "beyond",
@@ -117,18 +147,13 @@ TERMS = {
         ),
         # The colour contrast across the upper arm's long sides: where the sleeve lies over a
         # torso of the same cloth its histogram cannot place the elbow, but its outline (the
-        # shading at its sides) still can. In the defaults: with three views the elbow's
-        # error fell from 21 to 18 mm on the tuning material and from 34 to 21 mm on
-        # sequences rendered after the choice; with one view the same within the spread.
+        # shading at its sides) still can (docs/records/2026-12-16-upper-arm-outline.md).
         Term("upper_arm_edges", "edges", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW), weight=0.5),
         # The region past the elbow along the upper arm must not look like the upper arm:
-        # where the forearm folds back over the upper arm (a boxer's guard, a hand raised to
-        # the face) an elbow placed halfway along the fold scores its limbs and disc as well
-        # as the true one, but the sleeve continues beyond it. Gated by frame 0 as the
-        # forearm's (a straight arm's forearm continues the sleeve). In the defaults: one
-        # view, tracker seeds 0-5, elbow / wrist 8.4 / 9.5 -> 7.4 / 9.3 px on the tuning
-        # material (runs above 10 px 87 -> 71 of 216), 13.1 / 14.3 -> 11.6 / 13.2 px on
-        # sequences not tuned on; three views there 19.8 / 18.6 -> 18.1 / 17.7 mm.
+        # where the forearm folds back over the upper arm an elbow placed halfway along the
+        # fold scores its limbs and disc as well as the true one, but the sleeve continues
+        # beyond it. Gated by frame 0 as the forearm's
+        # (docs/records/2026-12-17-penalty-beyond-the-elbow.md).
         Term(
             "upper_arm_beyond",
             "beyond",
@@ -157,269 +182,481 @@ DEFAULT_TERMS = tuple(
 )
 
 
-class Recovery(NamedTuple):
-    """Track-loss recovery: after `after` lost frames in a row the proposal noise grows by
-    `growth` per frame, up to `max_spread` times normal; once the joint is found again it
-    shrinks by `decay` per frame back to normal."""
+class Dynamics(NamedTuple):
+    """Eq. (8), x_t = x_(t-1) + v_t with v_t ~ N(mu, diag(step_variance)), and the velocity
+    model mu of eqs. (11)-(12) (`hjm_jax.arm.dynamics`).
 
-    after: int = 3
-    growth: float = 1.5
-    max_spread: float = 6.0
-    decay: float = 0.7
-
-
-class Settings(NamedTuple):
-    """Settings of the HJM and naive filters.
-
-    Lengths in mm, variances in mm² per frame, image sizes in pixels.
+    Attributes:
+        step_variance: eq. (8)'s Sigma, the diagonal of the step's covariance, mm^2 per frame.
+        velocity: "ar2" (least squares, eqs. 11-12), "constant" or "none".
+        ar_history: frames of relative-velocity history the AR(2) fit uses.
+        ar_ridge: ridge towards constant velocity, relative to the data's scale.
+        ar_max_root: the AR(2) recursion's roots are kept within this modulus.
+        max_speed: mm per frame: the predicted velocity is clipped to this norm.
+        depth_velocity_gain: with one view, the gain on the predicted relative velocity along
+            its optical axis (one view's depth velocity is mostly its estimates' drift, and
+            extrapolating it makes the drift run away); several views see depth: gain 1.
     """
 
-    # Dynamics, eq. (8): x_t = x_{t-1} + v_t, v_t ~ N(mu, diag(sigma)).
-    sigma: tuple[float, float, float] = (40.0, 40.0, 40.0)
-    # A tracked shoulder moves by a proposal shaped in the first camera's frame: wide across
-    # the image, narrow along the viewing ray, where one view sees almost nothing.
-    root_sigma_across: float = 40.0
-    root_sigma_along: float = 4.0
-    # The proposal's shape: "fixed" is eq. (8)'s noise (`sigma`, and the shoulder's across /
-    # along); "motion" adds, per joint and frame, the velocity model's recent residuals
-    # (`motion_gain` times their running covariance) and a spread along the predicted
-    # velocity (`motion_along` of its speed, as std), the added part's component along the
-    # first view's ray scaled by `motion_depth` with one view (it sees little of depth;
-    # several views see every direction); std at most `motion_max` mm per axis.
-    proposal: str = "motion"
+    step_variance: tuple[float, float, float] = (40.0, 40.0, 40.0)
+    velocity: str = "ar2"
+    ar_history: int = 32
+    ar_ridge: float = 0.1
+    ar_max_root: float = 0.98
+    max_speed: float = 80.0
+    depth_velocity_gain: float = 0.0
+
+
+class Proposal(NamedTuple):
+    """How a joint's particles are drawn around their prediction (`hjm_jax.arm.model`).
+
+    Attributes:
+        root_variance_across, root_variance_along: a tracked shoulder's step variances,
+            mm^2 per frame, across and along the first view's ray (one view sees little
+            along it).
+        shape: "fixed", eq. (8)'s noise alone; "motion" adds, per joint and frame,
+            `motion_gain` times the running covariance of the velocity model's recent
+            residuals and a spread along the predicted velocity (`motion_along` of its
+            speed, a std), the added part's component along the first view's ray scaled by
+            `motion_depth` with one view; std at most `motion_max` mm per axis.
+        wide_fraction, wide_std: with several views, a share of the elbow's and wrist's
+            particles drawn `wide_std` mm per axis around the prediction (heavy tails: a
+            punch from rest moves the wrist 50-130 mm in a frame), from that prior itself,
+            so with no weight correction; not with one view, where wide draws find the
+            arm's look-alikes and mirror images in depth.
+        image_fraction: a share of the particles of the joint that `image_term` ends at,
+            drawn where the first view looks like that term's reference (ICONDENSATION,
+            `hjm_jax.arm.seeding`), over `image_grid`^2 cells weighted
+            exp(`image_sharpness` * back-projection), importance-corrected; 0: off.
+    """
+
+    root_variance_across: float = 40.0
+    root_variance_along: float = 4.0
+    shape: str = "motion"
     motion_gain: float = 1.0
     motion_along: float = 0.3
     motion_depth: float = 0.3
     motion_max: float = 60.0
-    # Velocity model, eqs. (11)-(12).
-    velocity: str = "ar2"
-    ar_history: int = 32  # frames of relative-velocity history the AR(2) fit uses
-    ar_ridge: float = 0.1  # ridge towards constant velocity, relative to the data's scale
-    ar_max_root: float = 0.98  # the AR(2) recursion's roots are kept within this modulus
-    max_speed: float = 80.0  # mm per frame: the predicted velocity is clipped to this norm
-    # With one view: gain on the predicted relative velocity along its optical axis. One view
-    # barely sees depth, so a depth velocity read off past estimates is mostly their drift,
-    # and extrapolating it makes the drift run away. Several views see depth: gain 1 there.
-    depth_velocity_gain: float = 0.0
-    # Appearance: regions and colour histograms. Regions are sized by each limb's apparent
-    # width: read off frame 0 per view (`measure_width`), else the seed's ArmHeight; it then
-    # follows the limb's depth (z0 / z) with several views (`width_with_depth_views`: they
-    # see depth, and a body walking towards a camera grows in it; one view's depth is its
-    # weakest guess, docs/records).
-    arm_height: float = 10.0  # the seed's ArmHeight, px
-    measure_width: bool = True
-    width_edge: float = 0.5  # a strip stops being the limb below this similarity to its axis
-    width_with_depth_views: bool = True
-    limb_fill: float = 0.7  # the limb rectangle's height over the limb's width
-    disc_scale: float = 0.6  # a disc's radius over its limb's width
-    beyond: float = 1.5  # length of the region beyond a limb's end, in widths
-    max_flexion: float = 155.0  # degrees: the elbow's human range ends here (the prior)
-    # Spatial templates (region "template"): side in limb widths, samples per side, and the
-    # colour difference (grey levels) at which a sample matches exp(-1/2).
-    template_scale: float = 4.0
-    template_samples: int = 8
-    template_sigma: float = 30.0
-    # Appearance drift: references blended towards the estimate's regions at this rate per
-    # frame where they still match (similarity >= drift_gate) and nothing is lost; 0: off.
-    drift: float = 0.02
-    drift_gate: float = 0.7
-    # Templates that follow a travelling body: seen from an angle that changes as the body
-    # crosses the view, the torso behind the shoulder slides against it by parallax, so a
-    # frame-0 template holds the shoulder back. The template's colours at the estimate are
-    # blended in at `template_drift` per template side the shoulder travels (a standing
-    # body keeps frame 0's), where it still matches (similarity >= `template_gate`).
-    template_drift: float = 2.5
-    template_gate: float = 0.3
-    edge_offset: float = 0.25  # region "edges": contrast measured this many widths either side
-    samples_along: int = 12
-    samples_across: int = 4
-    patch_size: float = 12.0  # side of the square around a joint's projection, px
-    patch_samples: int = 6  # per side of that square
-    bins: int = 8  # per colour channel; the histogram has bins**3 cells
-    bandwidth: float = 0.5  # soft-histogram kernel std, in bins
-    histogram: str = "hard"  # used to weight particles; gradients always use the soft one
-    interpolation: str = "nearest"  # for weighting; the soft histogram path samples bilinearly
-    # Likelihood: log p(z | x) = -likelihood_scale * (sum over similarity terms and views of
-    # weight * (1 - similarity) + sum over penalty terms and views of weight * penalty).
-    terms: tuple[Term, ...] = DEFAULT_TERMS
-    # A penalty against an image reference counts in each view as far as it does not already
-    # fire at frame 0's given pose (`arm.model.penalty_gates`): "beyond the wrist is not the
-    # forearm" is false of a bare forearm, whose hand looks like it, and held the wrist half
-    # a hand too far out (measured: three views, wrist 33 -> 24 mm).
-    penalty_gate: bool = True
-    likelihood_scale: float = 20.0  # traced
-    # Annealed layers per joint and frame (the HJM filter; 1 is the seed's single layer):
-    # re-weight by a softened likelihood (ESS kept at `layer_ess` N), resample, perturb with
-    # noise shrunk by `layer_shrink` per layer; the last layer weights by the likelihood.
-    layers: int = 1
-    layer_shrink: float = 0.5
-    layer_ess: float = 0.5
-    # Image-driven proposals (ICONDENSATION): a share of the particles of the joint that
-    # `image_term` ends at (the hand disc's: the wrist) drawn where the first view's image
-    # looks like that term's reference, over a grid of `image_grid`^2 cells the joint can
-    # reach, cells weighted exp(image_sharpness * back-projection); weights corrected by
-    # prior / proposal. 0 turns it off.
-    image_fraction: float = 0.0  # measured: with the motion-shaped proposal it did not pay
+    wide_fraction: float = 0.1
+    wide_std: float = 60.0
+    image_fraction: float = 0.0
     image_term: str = "hand_disc"
     image_grid: int = 16
     image_sharpness: float = 20.0
-    # Wide draws, with several views: the elbow's and the wrist's dynamics are a mixture, a
-    # share `wide_fraction` of the particles drawn `wide_sigma` mm per axis around the
-    # prediction (heavy tails: a punch from rest moves the wrist 50-130 mm in one frame,
-    # which no velocity model predicts), drawn from that prior itself, so with no weight
-    # correction. Not with one view, where wide draws find the arm's look-alikes and mirror
-    # images in depth (measured: README).
-    wide_fraction: float = 0.1
-    wide_sigma: float = 60.0
-    # Views weighted by what they see, per term and frame (constant over a frame's particles,
-    # so no hypothesis gains by hiding from a view): "visibility" scales a view by the share
-    # of the term's region inside it at the predicted pose, times for a limb how much of its
-    # length it sees (end-on: little). The weights keep each term's total, so one view is
-    # unchanged.
+
+
+class Regions(NamedTuple):
+    """Where the terms sample the image (`hjm_jax.arm.likelihood`). Sizes are in limb widths
+    unless named otherwise: each limb's apparent width is read off frame 0 per view
+    (`measure_width`), else `arm_width`, and with several views follows the limb's depth
+    (`follow_depth`: they see it, and a body walking towards a camera grows in it).
+
+    Attributes:
+        arm_width: the seed's ArmHeight: a limb's width in px when it is not measured.
+        measure_width: read each limb's width off frame 0.
+        width_edge: a strip stops being the limb below this similarity to its axis.
+        follow_depth: with several views, widths follow each limb's depth (z0 / z).
+        limb_fill: the limb rectangle's height over the limb's width.
+        disc_scale: a disc's radius over its limb's width.
+        beyond: length of the region beyond a limb's end, in widths.
+        edge_offset: region "edges": the contrast is taken this many widths either side.
+        samples_along, samples_across: samples of a limb rectangle.
+        patch_size, patch_samples: the seed's square around a joint: side in px, samples
+            per side.
+        template_scale, template_samples: the spatial template's side in limb widths and
+            its samples per side.
+    """
+
+    arm_width: float = 10.0
+    measure_width: bool = True
+    width_edge: float = 0.5
+    follow_depth: bool = True
+    limb_fill: float = 0.7
+    disc_scale: float = 0.6
+    beyond: float = 1.5
+    edge_offset: float = 0.25
+    samples_along: int = 12
+    samples_across: int = 4
+    patch_size: float = 12.0
+    patch_samples: int = 6
+    template_scale: float = 4.0
+    template_samples: int = 8
+
+
+class Histogram(NamedTuple):
+    """Colour histograms (`hjm_jax.arm.appearance`).
+
+    Attributes:
+        bins: per colour channel; a histogram has bins^3 cells.
+        bandwidth: the soft histogram's kernel std, in bins.
+        kind: the histogram that weights the particles, "hard" or "soft" (gradients always
+            use the soft one).
+        interpolation: pixel sampling for weighting, "nearest" or "bilinear" (the soft path
+            always samples bilinearly).
+    """
+
+    bins: int = 8
+    bandwidth: float = 0.5
+    kind: str = "hard"
+    interpolation: str = "nearest"
+
+    @property
+    def num_cells(self) -> int:
+        return self.bins**3
+
+
+class Appearance(NamedTuple):
+    """References that follow the subject (`hjm_jax.arm.model`).
+
+    Attributes:
+        drift, drift_gate: each reference histogram is blended towards the estimate's region
+            at rate `drift` per frame where it still matches (similarity >= `drift_gate`)
+            and no joint is lost; 0: off.
+        template_drift, template_gate: with one view, the shoulder template's colours at the
+            estimate are blended in at `template_drift` per template side the shoulder
+            travels (parallax slides the torso behind a travelling shoulder; a standing body
+            keeps frame 0's), where it still matches (similarity >= `template_gate`).
+    """
+
+    drift: float = 0.02
+    drift_gate: float = 0.7
+    template_drift: float = 2.5
+    template_gate: float = 0.3
+
+
+class Likelihood(NamedTuple):
+    """The likelihood: the table of terms and its fold (`hjm_jax.arm.likelihood`),
+
+        log p(z | x) = -scale * (sum over similarity terms and views of w (1 - similarity)
+                                 + sum over penalty terms and views of w penalty).
+
+    Attributes:
+        terms: the table (`TERMS` by name, or `Term`s of one's own).
+        scale: the inverse temperature above; traced (read as data, not compiled in).
+        penalty_gate: a penalty against an image reference counts in each view only as far
+            as it does not already fire at frame 0's given pose ("beyond the wrist is not
+            the forearm" is false of a bare forearm, whose hand looks like it).
+        view_weighting: "visibility": per term and frame, each view weighted by the share of
+            the term's region it sees at the cloud's centre (for a limb, times how much of
+            its length it sees), the weights keeping each term's total; "none": summed.
+        template_std: the colour difference (grey levels, a std) at which a template sample
+            matches exp(-1/2).
+        max_flexion: degrees: the elbow's human range ends here (the "flexion" prior).
+    """
+
+    terms: tuple[Term, ...] = DEFAULT_TERMS
+    scale: float = 20.0
+    penalty_gate: bool = True
     view_weighting: str = "visibility"
-    # Gradient refinement (optax): after a joint's estimate, `refine_steps` normalised
-    # gradient steps of the soft-histogram log-likelihood of its factor (bilinear sampling),
-    # the first `refine_rate` mm long, each `refine_decay` of the last, kept on the
-    # bone-length sphere; the best point met is kept.
-    refine_steps: int = 0
-    refine_rate: float = 4.0
-    refine_decay: float = 0.7
-    # Resampling.
-    resampler: str = "systematic"
-    resample_threshold: float = 1.0  # resample when ESS < threshold * N (1.0: every frame)
-    # A joint's estimate: "mode" climbs from the best particle to the cloud's dominant mode
-    # (weighted mean shift, `mode_steps` steps of a Gaussian kernel `mode_bandwidth` mm), so
-    # two depth branches are not averaged into a pose that is neither; "mean" is eq. (10).
-    # Put back on the bone-length sphere when `project_estimate`.
-    estimator: str = "mode"
-    mode_bandwidth: float = 30.0
-    mode_steps: int = 4
-    project_estimate: bool = True
-    # A joint is flagged lost when its best particle's similarity is below this (traced). A
-    # lost joint keeps its prediction and, after a few lost frames, widens its proposal.
-    lost_similarity: float = 0.3
+    template_std: float = 30.0
+    max_flexion: float = 155.0
+
+
+class Search(NamedTuple):
+    """Annealed layers per joint and frame (`hjm_jax.filters.hjm`; 1 is the seed's single
+    layer): re-weight by a softened likelihood (its ESS kept at `layer_ess` N), resample,
+    perturb with noise shrunk by `layer_shrink` per layer; the last layer weights by the
+    likelihood itself."""
+
+    layers: int = 1
+    layer_shrink: float = 0.5
+    layer_ess: float = 0.5
+
+
+class Estimator(NamedTuple):
+    """A joint's estimate from its weighted particles.
+
+    Attributes:
+        kind: "mode" climbs from the best particle to the cloud's dominant mode (weighted
+            mean shift), so two depth branches are not averaged into a pose that is
+            neither; "mean" is eq. (10).
+        bandwidth: the mean shift's Gaussian kernel std, mm.
+        steps: mean-shift steps.
+        onto_sphere: the estimate is put back onto the bone-length sphere.
+    """
+
+    kind: str = "mode"
+    bandwidth: float = 30.0
+    steps: int = 4
+    onto_sphere: bool = True
+
+
+class Refinement(NamedTuple):
+    """Gradient refinement (optax, `hjm_jax.arm.model`): after a joint's estimate, `steps`
+    normalised gradient steps of its factor's soft-histogram log-likelihood, the first
+    `first_step` mm long, each `decay` of the last, kept on the bone-length sphere; the best
+    point met is kept. 0 steps: off."""
+
+    steps: int = 0
+    first_step: float = 4.0
+    decay: float = 0.7
+
+
+class Resampling(NamedTuple):
+    """`method`: "systematic", "stratified" or "multinomial"; resample when the ESS is below
+    `threshold` N (1.0: every frame)."""
+
+    method: str = "systematic"
+    threshold: float = 1.0
+
+
+COMPONENTS = {
+    "dynamics": Dynamics,
+    "proposal": Proposal,
+    "regions": Regions,
+    "histogram": Histogram,
+    "appearance": Appearance,
+    "likelihood": Likelihood,
+    "search": Search,
+    "estimator": Estimator,
+    "refinement": Refinement,
+    "resampling": Resampling,
+    "recovery": Recovery,
+}
+
+# The flat names of earlier versions' settings (and files): name -> (component, field).
+FLAT = {
+    "sigma": ("dynamics", "step_variance"),
+    "velocity": ("dynamics", "velocity"),
+    "ar_history": ("dynamics", "ar_history"),
+    "ar_ridge": ("dynamics", "ar_ridge"),
+    "ar_max_root": ("dynamics", "ar_max_root"),
+    "max_speed": ("dynamics", "max_speed"),
+    "depth_velocity_gain": ("dynamics", "depth_velocity_gain"),
+    "root_sigma_across": ("proposal", "root_variance_across"),
+    "root_sigma_along": ("proposal", "root_variance_along"),
+    "proposal": ("proposal", "shape"),
+    "motion_gain": ("proposal", "motion_gain"),
+    "motion_along": ("proposal", "motion_along"),
+    "motion_depth": ("proposal", "motion_depth"),
+    "motion_max": ("proposal", "motion_max"),
+    "wide_fraction": ("proposal", "wide_fraction"),
+    "wide_sigma": ("proposal", "wide_std"),
+    "image_fraction": ("proposal", "image_fraction"),
+    "image_term": ("proposal", "image_term"),
+    "image_grid": ("proposal", "image_grid"),
+    "image_sharpness": ("proposal", "image_sharpness"),
+    "arm_height": ("regions", "arm_width"),
+    "measure_width": ("regions", "measure_width"),
+    "width_edge": ("regions", "width_edge"),
+    "width_with_depth_views": ("regions", "follow_depth"),
+    "limb_fill": ("regions", "limb_fill"),
+    "disc_scale": ("regions", "disc_scale"),
+    "beyond": ("regions", "beyond"),
+    "edge_offset": ("regions", "edge_offset"),
+    "samples_along": ("regions", "samples_along"),
+    "samples_across": ("regions", "samples_across"),
+    "patch_size": ("regions", "patch_size"),
+    "patch_samples": ("regions", "patch_samples"),
+    "template_scale": ("regions", "template_scale"),
+    "template_samples": ("regions", "template_samples"),
+    "bins": ("histogram", "bins"),
+    "bandwidth": ("histogram", "bandwidth"),
+    "histogram": ("histogram", "kind"),
+    "interpolation": ("histogram", "interpolation"),
+    "drift": ("appearance", "drift"),
+    "drift_gate": ("appearance", "drift_gate"),
+    "template_drift": ("appearance", "template_drift"),
+    "template_gate": ("appearance", "template_gate"),
+    "terms": ("likelihood", "terms"),
+    "likelihood_scale": ("likelihood", "scale"),
+    "penalty_gate": ("likelihood", "penalty_gate"),
+    "view_weighting": ("likelihood", "view_weighting"),
+    "template_sigma": ("likelihood", "template_std"),
+    "max_flexion": ("likelihood", "max_flexion"),
+    "layers": ("search", "layers"),
+    "layer_shrink": ("search", "layer_shrink"),
+    "layer_ess": ("search", "layer_ess"),
+    "estimator": ("estimator", "kind"),
+    "mode_bandwidth": ("estimator", "bandwidth"),
+    "mode_steps": ("estimator", "steps"),
+    "project_estimate": ("estimator", "onto_sphere"),
+    "refine_steps": ("refinement", "steps"),
+    "refine_rate": ("refinement", "first_step"),
+    "refine_decay": ("refinement", "decay"),
+    "resampler": ("resampling", "method"),
+    "resample_threshold": ("resampling", "threshold"),
+    "lost_similarity": ("recovery", "lost_similarity"),
+}
+# The fields the compiled program reads as data (from the scene): (component, field).
+TRACED = (("likelihood", "scale"), ("recovery", "lost_similarity"))
+
+
+class _Components(NamedTuple):
+    dynamics: Dynamics = Dynamics()
+    proposal: Proposal = Proposal()
+    regions: Regions = Regions()
+    histogram: Histogram = Histogram()
+    appearance: Appearance = Appearance()
+    likelihood: Likelihood = Likelihood()
+    search: Search = Search()
+    estimator: Estimator = Estimator()
+    refinement: Refinement = Refinement()
+    resampling: Resampling = Resampling()
     recovery: Recovery = Recovery()
-    # The naive filter scores its N^K whole-arm particles in blocks of this many.
-    block_size: int = 4096
+    block_size: int = 4096  # the naive filter scores its N^K particles in blocks of this many
+
+
+class Settings(_Components):
+    """Settings of the HJM and naive filters: one component per part of the tracker.
+
+    `Settings(histogram=Histogram(bins=6))`; the flat names of `FLAT` are taken too:
+    `Settings(bins=6)`, `settings.replace(bins=6, layers=2)`.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, *args: Any, **changes: Any) -> Settings:
+        components = {k: v for k, v in changes.items() if _is_component(k, v)}
+        flat = {k: v for k, v in changes.items() if k not in components}
+        out = super().__new__(cls, *args, **components)
+        return out.replace(**flat) if flat else out
+
+    def replace(self, **changes: Any) -> Settings:
+        """These settings with components, or fields by their flat names (`FLAT`), changed."""
+        parts = self._asdict()
+        for key, value in changes.items():
+            if _is_component(key, value):
+                parts[key] = value
+            elif key in FLAT:
+                component, field = FLAT[key]
+                parts[component] = parts[component]._replace(**{field: value})
+            else:
+                raise InputError(f"settings: unknown setting {key!r} (see hjm.Settings)")
+        return self._make(parts.values())
 
     @staticmethod
     def paper(**changes: Any) -> Settings:
         """The seed paper's filter: its limb-histogram likelihood (ArmHeight-wide
         rectangles, no other term), the dynamics' proposal alone, one layer, the views
         summed, and the weighted-mean estimate, eq. (10)."""
-        seed = dict(
-            terms=SEED_TERMS,
-            measure_width=False,
-            width_with_depth_views=False,
-            limb_fill=1.0,
-            estimator="mean",
-            image_fraction=0.0,
-            wide_fraction=0.0,
-            drift=0.0,
-            view_weighting="none",
-            proposal="fixed",
+        seed = Settings(
+            regions=Regions(measure_width=False, follow_depth=False, limb_fill=1.0),
+            likelihood=Likelihood(terms=SEED_TERMS, view_weighting="none"),
+            estimator=Estimator(kind="mean"),
+            proposal=Proposal(shape="fixed", wide_fraction=0.0, image_fraction=0.0),
+            appearance=Appearance(drift=0.0),
         )
-        return Settings(**{**seed, **changes})
+        return seed.replace(**changes)
 
     def validate(self) -> Settings:
         """Raise InputError for a setting outside its domain; return it hashable (tuples)."""
-        _one_of("resampler", self.resampler, RESAMPLERS)
-        _one_of("velocity", self.velocity, VELOCITY_MODELS)
-        _one_of("interpolation", self.interpolation, INTERPOLATIONS)
-        _one_of("histogram", self.histogram, HISTOGRAMS)
-        _one_of("estimator", self.estimator, ESTIMATORS)
-        _one_of("view_weighting", self.view_weighting, VIEW_WEIGHTINGS)
-        _one_of("proposal", self.proposal, PROPOSALS)
-        if min(self.motion_gain, self.motion_along, self.motion_depth) < 0 or not (
-            self.motion_max > 0
-        ):
+        d, p, r, h = self.dynamics, self.proposal, self.regions, self.histogram
+        a, lk, se, e = self.appearance, self.likelihood, self.search, self.estimator
+        rf, rs, rc = self.refinement, self.resampling, self.recovery
+        _one_of("resampling.method", rs.method, RESAMPLERS)
+        _one_of("dynamics.velocity", d.velocity, VELOCITY_MODELS)
+        _one_of("histogram.interpolation", h.interpolation, INTERPOLATIONS)
+        _one_of("histogram.kind", h.kind, HISTOGRAMS)
+        _one_of("estimator.kind", e.kind, ESTIMATORS)
+        _one_of("likelihood.view_weighting", lk.view_weighting, VIEW_WEIGHTINGS)
+        _one_of("proposal.shape", p.shape, PROPOSALS)
+        if min(p.motion_gain, p.motion_along, p.motion_depth) < 0 or not p.motion_max > 0:
             raise InputError(
-                "settings.motion_gain, motion_along and motion_depth must be at least 0, "
-                "motion_max positive"
+                "settings.proposal.motion_gain, motion_along and motion_depth must be at "
+                "least 0, motion_max positive"
             )
-        if self.refine_steps < 0:
-            raise InputError("settings.refine_steps: must be at least 0")
-        if not self.refine_rate > 0 or not 0 < self.refine_decay <= 1:
-            raise InputError("settings.refine_rate must be positive, refine_decay in (0, 1]")
-        for name in (
-            "limb_fill",
-            "disc_scale",
-            "beyond",
-            "mode_bandwidth",
-            "template_scale",
-            "template_sigma",
-            "edge_offset",
-        ):
-            if not getattr(self, name) > 0:
-                raise InputError(f"settings.{name}: must be positive")
-        if not 0 < self.width_edge < 1:
-            raise InputError("settings.width_edge: must be between 0 and 1")
-        if not 0 <= self.image_fraction < 1:
-            raise InputError("settings.image_fraction: must be in [0, 1)")
-        if not 0 <= self.wide_fraction < 1 or not self.wide_sigma > 0:
-            raise InputError("settings.wide_fraction must be in [0, 1), wide_sigma positive")
-        if self.image_grid < 2 or not self.image_sharpness >= 0:
-            raise InputError("settings.image_grid must be at least 2, image_sharpness >= 0")
-        if not 0 <= self.drift < 1 or not 0 <= self.drift_gate <= 1:
-            raise InputError("settings.drift must be in [0, 1), drift_gate in [0, 1]")
-        if not self.template_drift >= 0 or not 0 <= self.template_gate <= 1:
-            raise InputError("settings.template_drift must be >= 0, template_gate in [0, 1]")
-        if self.layers < 1:
-            raise InputError("settings.layers: must be at least 1")
-        if not 0 < self.layer_shrink <= 1 or not 0 < self.layer_ess < 1:
+        if rf.steps < 0:
+            raise InputError("settings.refinement.steps: must be at least 0")
+        if not rf.first_step > 0 or not 0 < rf.decay <= 1:
+            raise InputError("settings.refinement.first_step must be positive, decay in (0, 1]")
+        positive = [
+            ("regions", "limb_fill"),
+            ("regions", "disc_scale"),
+            ("regions", "beyond"),
+            ("regions", "template_scale"),
+            ("regions", "edge_offset"),
+            ("estimator", "bandwidth"),
+            ("likelihood", "template_std"),
+            ("likelihood", "scale"),
+        ]
+        for component, name in positive:
+            if not getattr(getattr(self, component), name) > 0:
+                raise InputError(f"settings.{component}.{name}: must be positive")
+        if not 0 < r.width_edge < 1:
+            raise InputError("settings.regions.width_edge: must be between 0 and 1")
+        if not 0 <= p.image_fraction < 1:
+            raise InputError("settings.proposal.image_fraction: must be in [0, 1)")
+        if not 0 <= p.wide_fraction < 1 or not p.wide_std > 0:
+            raise InputError("settings.proposal.wide_fraction must be in [0, 1), wide_std positive")
+        if p.image_grid < 2 or not p.image_sharpness >= 0:
             raise InputError(
-                "settings.layer_shrink in (0, 1] and layer_ess in (0, 1): out of range"
+                "settings.proposal.image_grid must be at least 2, image_sharpness >= 0"
             )
-        if self.mode_steps < 0:
-            raise InputError("settings.mode_steps: must be at least 0")
-        if len(self.sigma) != 3 or min(self.sigma) <= 0:
-            raise InputError("settings.sigma: must hold three positive variances")
-        for name in (
-            "samples_along",
-            "samples_across",
-            "patch_samples",
-            "bins",
-            "block_size",
-            "template_samples",
-        ):
-            if getattr(self, name) < 1:
-                raise InputError(f"settings.{name}: must be at least 1")
-        if self.ar_history < 4:
-            raise InputError("settings.ar_history: must be at least 4 frames")
-        if not self.likelihood_scale > 0:
-            raise InputError("settings.likelihood_scale: must be positive")
-        terms = tuple(_check_term(Term(*t)) for t in self.terms)
+        if not 0 <= a.drift < 1 or not 0 <= a.drift_gate <= 1:
+            raise InputError("settings.appearance.drift must be in [0, 1), drift_gate in [0, 1]")
+        if not a.template_drift >= 0 or not 0 <= a.template_gate <= 1:
+            raise InputError(
+                "settings.appearance.template_drift must be >= 0, template_gate in [0, 1]"
+            )
+        if se.layers < 1:
+            raise InputError("settings.search.layers: must be at least 1")
+        if not 0 < se.layer_shrink <= 1 or not 0 < se.layer_ess < 1:
+            raise InputError(
+                "settings.search.layer_shrink in (0, 1] and layer_ess in (0, 1): out of range"
+            )
+        if e.steps < 0:
+            raise InputError("settings.estimator.steps: must be at least 0")
+        if len(d.step_variance) != 3 or min(d.step_variance) <= 0:
+            raise InputError("settings.dynamics.step_variance: must hold three positive variances")
+        whole = [
+            ("regions", "samples_along"),
+            ("regions", "samples_across"),
+            ("regions", "patch_samples"),
+            ("regions", "template_samples"),
+            ("histogram", "bins"),
+        ]
+        for component, name in whole:
+            if getattr(getattr(self, component), name) < 1:
+                raise InputError(f"settings.{component}.{name}: must be at least 1")
+        if self.block_size < 1:
+            raise InputError("settings.block_size: must be at least 1")
+        if d.ar_history < 4:
+            raise InputError("settings.dynamics.ar_history: must be at least 4 frames")
+        terms = tuple(_check_term(Term(*t)) for t in lk.terms)
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
-            raise InputError("settings.terms: term names must be unique")
+            raise InputError("settings.likelihood.terms: term names must be unique")
         regions = {t.name: t.region for t in terms}
         for t in terms:
+            where = f"settings.likelihood.terms: {t.name}'s reference {t.reference!r}"
             if t.reference and t.reference not in names:
-                raise InputError(f"settings.terms: {t.name}'s reference {t.reference!r} is no term")
+                raise InputError(f"{where} is no term")
             if regions.get(t.reference) in PRIOR_REGIONS:
-                raise InputError(f"settings.terms: {t.name}'s reference {t.reference!r} is a prior")
+                raise InputError(f"{where} is a prior")
         return self._replace(
-            sigma=tuple(float(v) for v in self.sigma),
-            terms=terms,
-            recovery=Recovery(*self.recovery),
+            dynamics=d._replace(step_variance=tuple(float(v) for v in d.step_variance)),
+            likelihood=lk._replace(terms=terms),
+            recovery=Recovery(*rc),
         )
 
     def static(self) -> Settings:
         """These settings with the traced fields at their defaults: the compiled program's key."""
-        return self._replace(**{name: _DEFAULTS[name] for name in TRACED})
+        out = self
+        for component, field in TRACED:
+            default = getattr(getattr(_DEFAULTS, component), field)
+            out = out._replace(**{component: getattr(out, component)._replace(**{field: default})})
+        return out
 
     def traced(self) -> dict[str, float]:
-        """The traced fields' values, for the scene's arrays."""
-        return {name: float(getattr(self, name)) for name in TRACED}
+        """The traced fields' values, for the scene's arrays, by their flat names."""
+        return {
+            name: float(getattr(getattr(self, component), field))
+            for name, (component, field) in FLAT.items()
+            if (component, field) in TRACED
+        }
 
-    @property
-    def num_bins(self) -> int:
-        return self.bins**3
+
+_DEFAULTS = _Components()
 
 
-# Fields the compiled program reads as data (from the scene), not as constants.
-TRACED = ("likelihood_scale", "lost_similarity")
-_DEFAULTS = Settings()._asdict()
+def _is_component(key: str, value: Any) -> bool:
+    """Whether `key=value` sets a whole component (not a field of the same flat name, such
+    as `histogram="soft"` or `proposal="fixed"`)."""
+    if key == "block_size":
+        return True
+    kind = COMPONENTS.get(key)
+    return kind is not None and isinstance(value, tuple) and not isinstance(value, str)
 
 
 def _one_of(name: str, value: Any, choices: tuple[str, ...]) -> None:
@@ -428,7 +665,7 @@ def _one_of(name: str, value: Any, choices: tuple[str, ...]) -> None:
 
 
 def _check_term(term: Term) -> Term:
-    where = f"settings.terms: {term.name!r}"
+    where = f"settings.likelihood.terms: {term.name!r}"
     if term.region not in REGION_JOINTS:
         raise InputError(f"{where}: unknown region {term.region!r}")
     joints, factors = tuple(int(j) for j in term.joints), tuple(int(j) for j in term.factors)

@@ -1,13 +1,19 @@
 """Settings from a TOML file (`hjm track --config FILE.toml`, `hjm.load_settings`), and back.
 
-Any field of `Settings` by name, at the file's top level:
+One table per component of `Settings`, each with that component's fields:
 
     preset = "paper"            # optional: start from Settings.paper() instead of Settings()
+    [search]
     layers = 3
-    sigma = [40.0, 40.0, 40.0]
+    [dynamics]
+    step_variance = [40.0, 40.0, 40.0]
+    [likelihood]
     terms = ["upper_arm", "forearm", "hand_disc"]   # names from hjm.settings.TERMS, or tables
     [recovery]
     after = 5
+
+The flat names of earlier versions' files (`layers = 3`, `sigma = [...]`, `terms = [...]` at
+the top level: `hjm.settings.FLAT`) still load; a field set both ways is refused.
 
 Unknown keys and values of the wrong type are refused by name (`InputError`), before any
 value reaches the filter; values in the wrong range are refused by `Settings.validate`.
@@ -21,7 +27,7 @@ from typing import Any
 
 from hjm_jax.data.files import read_toml
 from hjm_jax.errors import InputError
-from hjm_jax.settings import TERMS, Recovery, Settings, Term
+from hjm_jax.settings import COMPONENTS, FLAT, TERMS, Settings, Term
 
 PRESETS = {"default": Settings, "paper": Settings.paper}
 _TERM_FIELDS = Term._fields
@@ -33,19 +39,42 @@ def load_settings(path: str | os.PathLike) -> Settings:
 
 
 def settings_from_dict(data: dict, where: str = "settings") -> Settings:
-    """Settings from a mapping of field names to values, type-checked by name, validated."""
+    """Settings from a mapping of component tables (or flat field names) to values,
+    type-checked by name, validated."""
     data = dict(data)
     preset = data.pop("preset", "default")
     if preset not in PRESETS:
         raise InputError(f"{where}: preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     base = PRESETS[preset]()
-    changes = {}
+    changes: dict[str, dict[str, Any]] = {}
+
+    def put(component: str, field: str, value: Any, name: str) -> None:
+        fields = changes.setdefault(component, {})
+        if field in fields:
+            raise InputError(f"{where}: {component}.{field} is set twice ({name})")
+        default = getattr(getattr(base, component), field)
+        fields[field] = _coerce(name, value, default, where)
+
+    block_size = base.block_size
     for key, value in data.items():
-        if key not in Settings._fields:
+        if key in COMPONENTS and isinstance(value, dict):
+            component = getattr(base, key)
+            for field, v in value.items():
+                if field not in component._fields:
+                    raise InputError(f"{where}: unknown setting {key}.{field} (see hjm.Settings)")
+                put(key, field, v, f"{key}.{field}")
+        elif key in COMPONENTS and key not in FLAT:
+            fields = ", ".join(getattr(base, key)._fields)
+            raise InputError(f"{where}: {key} must be a table of {fields}")
+        elif key == "block_size":
+            block_size = _coerce(key, value, base.block_size, where)
+        elif key in FLAT:
+            put(*FLAT[key], value, key)
+        else:
             raise InputError(f"{where}: unknown setting {key!r} (see hjm.Settings)")
-        changes[key] = _coerce(key, value, getattr(base, key), where)
+    parts = {name: getattr(base, name)._replace(**fields) for name, fields in changes.items()}
     try:
-        return base._replace(**changes).validate()
+        return base._replace(**parts, block_size=block_size).validate()
     except InputError as e:
         raise InputError(f"{where}: {e}") from None
 
@@ -54,20 +83,10 @@ def _coerce(key: str, value: Any, default: Any, where: str) -> Any:
     def bad(want: str) -> InputError:
         return InputError(f"{where}: {key} must be {want}, got {value!r}")
 
-    if key == "terms":
+    if key.split(".")[-1] == "terms":
         if not isinstance(value, list) or not value:
             raise bad("a list of term names or tables")
         return tuple(_term(v, where) for v in value)
-    if key == "recovery":
-        if not isinstance(value, dict):
-            raise bad("a table of " + ", ".join(Recovery._fields))
-        unknown = set(value) - set(Recovery._fields)
-        if unknown:
-            raise InputError(f"{where}: unknown setting recovery.{sorted(unknown)[0]}")
-        fields = {
-            k: _coerce(f"recovery.{k}", v, getattr(default, k), where) for k, v in value.items()
-        }
-        return default._replace(**fields)
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise bad("true or false")
@@ -122,19 +141,21 @@ def _term(value: Any, where: str) -> Term:
 
 
 def settings_to_toml(settings: Settings) -> str:
-    """TOML text of every field: what `--dry-run` prints, loadable again by `load_settings`."""
-    lines, tables = [], []
-    for key, value in settings._asdict().items():
-        if key == "recovery":
-            tables.append("[recovery]")
-            tables += [f"{k} = {_toml_value(v)}" for k, v in value._asdict().items()]
-        elif key == "terms":
-            for t in value:
-                tables.append("[[terms]]")
-                tables += [f"{k} = {_toml_value(v)}" for k, v in t._asdict().items()]
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    return "\n".join(lines + [""] + tables) + "\n"
+    """TOML text of every component's fields: what `--dry-run` prints, loadable again by
+    `load_settings`."""
+    lines = [f"block_size = {_toml_value(settings.block_size)}"]
+    for name in COMPONENTS:
+        lines += ["", f"[{name}]"]
+        terms = []
+        for key, value in getattr(settings, name)._asdict().items():
+            if key == "terms":
+                for t in value:
+                    terms += ["", f"[[{name}.terms]]"]
+                    terms += [f"{k} = {_toml_value(v)}" for k, v in t._asdict().items()]
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+        lines += terms
+    return "\n".join(lines) + "\n"
 
 
 def _toml_value(value: Any) -> str:

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import SPEC_CAMERA, count_compiles
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from hjm_jax.arm import appearance, likelihood
+from hjm_jax.arm import appearance, terms
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.calibration import camera_from_dict
 from hjm_jax.settings import Settings, Term
@@ -133,6 +133,7 @@ def test_soft_assignment_rows_sum_to_one_and_match_kernel_mass():
 
 @settings(max_examples=50, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.integers(1, 40))
+@example(seed=75885, n=3)  # found by this test: soft shares an ulp below zero
 def test_histograms_normalised_and_bhattacharyya_bounds(seed, n):
     rng = np.random.default_rng(seed)
     # A fixed shape (40 samples, the first n weighted) so the kernels compile once.
@@ -176,13 +177,13 @@ def test_soft_likelihood_gradient_wrt_3d_joint_is_finite_and_nonzero():
     wrist = jnp.array([40.0, 0.0, 1450.0])
     ref = appearance.soft_histogram(jnp.array([[200.0, 40.0, 40.0]]), jnp.ones(1), 8, 0.5)
     limb = Term("limb", "limb", (0, 1), factors=(1,))
-    table = likelihood.Table((limb,), (limb,), (0,))
+    table = terms.Table((limb,), (limb,), (0,))
 
     def f(p):
         pose = jnp.stack([shoulder, p, p])
-        return likelihood.term_scores(
-            s, table, (0,), img[None], cam, ref[None, None], jnp.ones(1), pose, kind="soft"
-        )[0]
+        scoring = terms.Scoring(s.regions, s.histogram, s.likelihood, table)
+        evidence = terms.Evidence(img[None], cam, ref[None, None], jnp.zeros((1, 1, 1, 4)), None)
+        return terms.term_scores(scoring, (0,), evidence, pose, jnp.ones(1), kind="soft")[0]
 
     g = np.asarray(jax.jit(jax.grad(f))(wrist))
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0

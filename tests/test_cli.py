@@ -12,7 +12,8 @@ from test_io import make_folder
 import hjm_jax as hjm
 from hjm_jax import __version__
 from hjm_jax.app.cli import main
-from hjm_jax.data.files import load_camera, read_joint_csv
+from hjm_jax.data.camera_files import load_camera
+from hjm_jax.data.files import read_joint_csv
 from hjm_jax.data.opencv import cv2
 
 

@@ -34,37 +34,37 @@ class ToyModel:
     def __init__(self, lost_similarity=-np.inf):
         self.lost_similarity = jnp.float32(lost_similarity)
 
-    def init_dynamics(self, estimates):
+    def init_state(self, estimates):
         return jnp.zeros((), estimates.dtype)
 
-    def update_dynamics(self, dynamics, estimates, lost, obs):
-        return dynamics
+    def update_state(self, model_state, estimates, lost, obs):
+        return model_state
 
-    def predict(self, j, x, parent_prev, parent_now, dynamics):
+    def predict(self, ctx, x):
         return A * x
 
-    def perturb(self, key, j, x, parent_now, spread, dynamics):
+    def perturb(self, key, ctx, x, spread):
         return x + jnp.sqrt(Q) * jax.random.normal(key, x.shape, x.dtype)
 
-    def propose(self, key, j, means, parent_now, spread, current, dynamics, obs):
-        return self.perturb(key, j, means, parent_now, spread, dynamics), jnp.zeros(means.shape[0])
+    def propose(self, key, ctx, means, spread):
+        return self.perturb(key, ctx, means, spread), jnp.zeros(means.shape[0])
 
     def log_likelihood(self, j, x, obs):
         return -0.5 * jnp.sum((obs[j] - x) ** 2, -1) / R
 
-    def score(self, j, x, current, dynamics, obs):
-        ll = self.log_likelihood(j, x, obs)
+    def score(self, ctx, x):
+        ll = self.log_likelihood(ctx.j, x, ctx.obs)
         return Scored(ll, ll)
 
-    def score_chain(self, x, dynamics, obs):
+    def score_chain(self, x, model_state, obs):
         ll = -0.5 * jnp.sum((obs[None] - x) ** 2, (-1, -2)) / R
         return Scored(ll, ll)
 
-    def estimate(self, j, log_weights, x, parent_estimate):
+    def estimate(self, ctx, log_weights, x):
         return weighted_mean(log_weights, x)
 
-    def refine(self, j, estimate, current, dynamics, obs):
-        return estimate
+    def refine(self, ctx, estimate):
+        return estimate, jnp.zeros((), estimate.dtype)
 
 
 def toy_model(lost_similarity=-np.inf) -> ChainModel:
@@ -213,8 +213,10 @@ class ChainToy(ToyModel):
     estimate, so it must match the cascade: a Kalman filter on the parent, then one on the
     offset observed as `y_c - parent estimate`."""
 
-    def predict(self, j, x, parent_prev, parent_now, dynamics):
-        return A * x if parent_now is None else parent_now + A * (x - parent_prev)
+    def predict(self, ctx, x):
+        if ctx.parent_now is None:
+            return A * x
+        return ctx.parent_now + A * (x - ctx.parent_prev)
 
 
 def simulate_chain(seed):

@@ -13,9 +13,10 @@ import pytest
 from helpers import count_compiles, rendered_sequence
 
 import hjm_jax as hjm
-from hjm_jax.arm import appearance, likelihood
+from hjm_jax.arm import appearance, references, regions, terms
 from hjm_jax.arm.model import ArmModel, make_scene
 from hjm_jax.arm.projection import stack
+from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain
 from hjm_jax.settings import ELBOW, SHOULDER, WRIST, Term
 
@@ -50,20 +51,21 @@ def _model(settings, frames, cams, pose, root="tracked"):
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _term_score(st, table, obs, cams, pose, frame0, pose0, geometry):
-    refs = likelihood.reference_histograms(st, table, frame0, cams, pose0, geometry)
-    templates = likelihood.reference_templates(st, table, frame0, cams, pose0, geometry)
-    scores = likelihood.term_scores(
-        st, table, (0,), obs, cams, refs, jnp.ones(1), pose, None, geometry, templates
+    refs = references.reference_histograms(
+        st.regions, st.histogram, table, frame0, cams, pose0, geometry
     )
-    return scores[0]
+    templates = references.reference_templates(st.regions, table, frame0, cams, pose0, geometry)
+    scoring = terms.Scoring(st.regions, st.histogram, st.likelihood, table)
+    evidence = terms.Evidence(obs, cams, refs, templates, geometry)
+    return terms.term_scores(scoring, (0,), evidence, pose, jnp.ones(1))[0]
 
 
 def _one_term(model, term, pose, obs, frame0, pose0):
     """One term's score at one pose, through a table holding that term alone (reference;
     compiled once per term, as op-by-op dispatch of the template's samples took minutes)."""
-    by_name = {t.name: t for t in model.settings.terms}
+    by_name = {t.name: t for t in model.settings.likelihood.terms}
     ref = by_name[term.reference] if term.reference else term
-    table = likelihood.Table((term,), (ref,), (0,))
+    table = terms.Table((term,), (ref,), (0,))
     cams, geometry = model.scene.cameras, model.scene.geometry
     return float(_term_score(model.settings, table, obs, cams, pose, frame0, pose0, geometry))
 
@@ -83,7 +85,9 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
     the terms listing its joint, each term scored on its own (the reference); the chain's is
     the same over every term with a tracked factor."""
     frames, cams, truth = frames_and_pose
-    settings = hjm.Settings(terms=(*hjm.Settings().terms, ELBOW_PATCH, FOREARM_UNLIKE_UPPER))
+    settings = hjm.Settings(
+        terms=(*hjm.Settings().likelihood.terms, ELBOW_PATCH, FOREARM_UNLIKE_UPPER)
+    )
     settings = settings.validate()
     model = _model(settings, frames, cams, truth[0], root)
     frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
@@ -96,8 +100,8 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         d = poses[:, j] - poses[:, j - 1]
         poses[:, j] = poses[:, j - 1] + d * (bones[j - 1] / np.linalg.norm(d, axis=-1))[:, None]
     tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
-    chain_scored = jax.jit(model.score_chain)(tracked, model.init_dynamics(tracked[0]), obs)
-    active = [t for t in settings.terms if set(t.factors) & set(model.chain.tracked)]
+    chain_scored = jax.jit(model.score_chain)(tracked, model.init_state(tracked[0]), obs)
+    active = [t for t in settings.likelihood.terms if set(t.factors) & set(model.chain.tracked)]
     assert [t.name for t in model.table.terms] == [t.name for t in active]
     for p in range(3):
         pose = poses[p].copy()
@@ -112,8 +116,9 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         # The elbow's factor, scored with the shoulder where the pose has it.
         j = model.chain.index(ELBOW)
         current = pose[np.asarray(model.chain.tracked)]
-        dyn = model.init_dynamics(current)
-        got = jax.jit(model.score, static_argnums=0)(j, pose[ELBOW][None], current, dyn, obs)
+        dyn = model.init_state(current)
+        ctx = JointContext(j, current, None, None, dyn, obs)
+        got = jax.jit(lambda x, ctx=ctx: model.score(ctx, x))(pose[ELBOW][None])
         mine = [t for t in active if ELBOW in t.factors]
         assert any(t.kind == "penalty" for t in mine)  # the penalty beyond the elbow
         assert float(got.log_likelihood[0]) == pytest.approx(_folded(mine, scores, gates), abs=1e-4)
@@ -127,7 +132,7 @@ def test_a_toy_term_changes_the_track_without_touching_the_filters(frames_and_po
     frames, cam, truth = rendered_sequence(12, seed=2)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
     plain = hjm.track(seq, particles=30, root="fixed")
-    settings = hjm.Settings(terms=(*hjm.Settings().terms, ELBOW_PATCH))
+    settings = hjm.Settings(terms=(*hjm.Settings().likelihood.terms, ELBOW_PATCH))
     toy = hjm.track(seq, particles=30, root="fixed", settings=settings)
     assert np.all(np.isfinite(toy.joints)) and not np.array_equal(plain.joints, toy.joints)
 
@@ -144,13 +149,13 @@ def test_bad_terms_are_refused_by_name():
         (Term("forearm", "patch", (WRIST,), (WRIST,)), "unique"),
     ]:
         with pytest.raises(hjm.InputError, match=says):
-            hjm.Settings(terms=(*hjm.Settings().terms, term)).validate()
+            hjm.Settings(terms=(*hjm.Settings().likelihood.terms, term)).validate()
 
 
 def test_a_tracked_joint_without_a_term_is_refused():
     frames, cam, truth = rendered_sequence(3, seed=3)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
-    no_patch = tuple(t for t in hjm.Settings().terms if t.name != "shoulder_template")
+    no_patch = tuple(t for t in hjm.Settings().likelihood.terms if t.name != "shoulder_template")
     no_patch = tuple(
         t._replace(factors=tuple(f for f in t.factors if f != SHOULDER)) for t in no_patch
     )
@@ -215,17 +220,18 @@ def test_shoulder_factor_scores_the_upper_arm_to_the_carried_elbow(frames_and_po
     frame0, pose0 = frames[0][None], jnp.asarray(truth[0], jnp.float32)
     obs = frames[1][None]
     current = jnp.asarray(truth[0], jnp.float32)
-    dyn = model.init_dynamics(current)
+    dyn = model.init_state(current)
     velocity = dyn.velocity
     velocity = velocity._replace(mean=velocity.mean.at[1].set(jnp.array([5.0, 0.0, -3.0])))
     dyn = dyn._replace(velocity=velocity)
     shoulder = current[SHOULDER] + jnp.array([12.0, -4.0, 6.0])
-    got = jax.jit(model.score, static_argnums=0)(0, shoulder[None], current, dyn, obs)
+    ctx = JointContext(0, current, None, None, dyn, obs)
+    got = jax.jit(lambda x: model.score(ctx, x))(shoulder[None])
     elbow = current[ELBOW] + (shoulder - current[SHOULDER]) + velocity.mean[1]
     bone = jnp.linalg.norm(current[ELBOW] - current[SHOULDER])
     elbow = shoulder + (elbow - shoulder) * bone / jnp.linalg.norm(elbow - shoulder)
     pose = current.at[SHOULDER].set(shoulder).at[ELBOW].set(elbow)
-    terms = {t.name: t for t in settings.terms}
+    terms = {t.name: t for t in settings.likelihood.terms}
     s_template = _one_term(model, terms["shoulder_template"], pose, obs, frame0, pose0)
     s_upper = _one_term(model, terms["upper_arm"], pose, obs, frame0, pose0)
     edges = terms["upper_arm_edges"]  # the upper arm's outline, to the same carried elbow
@@ -243,11 +249,11 @@ def test_appearance_drift_blends_references_only_where_they_still_match(frames_a
     for gate, lost, moves in [(0.0, False, True), (1.0, False, False), (0.0, True, False)]:
         settings = hjm.Settings(drift=0.25, drift_gate=gate).validate()
         model = _model(settings, frames, cams, truth[0])
-        state = model.init_dynamics(pose)
+        state = model.init_state(pose)
         lost_flags = jnp.array([lost, False, False])
-        new = jax.jit(model.update_dynamics)(state, pose, lost_flags, obs).references
-        now = jax.jit(likelihood.reference_histograms, static_argnums=(0, 1))(
-            settings, model.table, obs, cams, pose, model.scene.geometry
+        new = jax.jit(model.update_state)(state, pose, lost_flags, obs).references
+        now = jax.jit(references.reference_histograms, static_argnums=(0, 1, 2))(
+            settings.regions, settings.histogram, model.table, obs, cams, pose, model.scene.geometry
         )
         want = 0.75 * state.references + 0.25 * now if moves else state.references
         np.testing.assert_allclose(np.asarray(new), np.asarray(want), atol=1e-6)
@@ -272,24 +278,24 @@ def test_templates_follow_a_travelling_body_only(frames_and_pose):
     for speed, gate, lost, rate in cases:
         settings = hjm.Settings(template_drift=3.0, template_gate=gate).validate()
         model = _model(settings, frames, cams, truth[0])
-        state = model.init_dynamics(pose)
+        state = model.init_state(pose)
         velocity = state.velocity._replace(
             mean=state.velocity.mean.at[0].set(jnp.array([speed, 0.0, 0.0], jnp.float32))
         )
-        # `update_dynamics` refits the velocity; the drift reads the refitted one, so call
+        # `update_state` refits the velocity; the drift reads the refitted one, so call
         # the drift with a velocity given here.
         new = jax.jit(model._drift_templates)(
             state.templates, velocity, pose, jnp.array([lost, False, False]), obs
         )
         now = np.asarray(
-            jax.jit(likelihood.reference_templates, static_argnums=(0, 1))(
-                settings, model.table, obs, cams, pose, model.scene.geometry
+            jax.jit(references.reference_templates, static_argnums=(0, 1))(
+                settings.regions, model.table, obs, cams, pose, model.scene.geometry
             )
         )
         old = np.asarray(state.templates)
         if rate is None:
             g = model.scene.geometry
-            side = settings.template_scale * float(g.widths[0, 0]) * float(g.depths0[0, 0])
+            side = settings.regions.template_scale * float(g.widths[0, 0]) * float(g.depths0[0, 0])
             side = side / float(cams.K[0, 0, 0])
             rate = min(1.0, 3.0 * speed / side)
             assert 0.05 < rate < 1.0, rate  # the case exercises the formula, not the clip
@@ -334,19 +340,19 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
     beyond = [t.name for t in table.terms].index("forearm_beyond")
     refs = model.scene.references
     # The penalty's own score at the given pose, from frame 0's regions.
-    region = likelihood.REGIONS["beyond"]
-    uv, _ = likelihood.project_pose(cams, pose0)
+    region = regions.SAMPLERS["beyond"]
+    uv, _ = regions.project_pose(cams, pose0)
     width = model.scene.geometry.widths[0, 1]
-    xs, ys, ws = region(settings, uv[0, np.asarray(table.terms[beyond].joints)], width)
+    xs, ys, ws = region(settings.regions, uv[0, np.asarray(table.terms[beyond].joints)], width)
     hist = appearance.region_histograms(
         frame0,
-        likelihood.view_sizes(cams),
+        regions.view_sizes(cams),
         jnp.zeros(1, jnp.int32),
         xs[None],
         ys[None],
         ws[None],
-        bins=settings.bins,
-        interpolation=settings.interpolation,
+        bins=settings.histogram.bins,
+        interpolation=settings.histogram.interpolation,
     )
     fired = float(appearance.bhattacharyya(hist[0], refs[0, table.reference_of[beyond]]))
     gates = np.asarray(model.scene.gates)
@@ -354,14 +360,15 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
     want[0, beyond] = np.clip(1.0 - fired, 0.0, 1.0)
     np.testing.assert_allclose(gates, want, atol=1e-5)
     assert 0.0 < want[0, beyond] < 1.0  # the case is not at a clip
-    ungated = _model(settings._replace(penalty_gate=False), frames, cams, truth[0])
+    ungated = _model(settings.replace(penalty_gate=False), frames, cams, truth[0])
     np.testing.assert_array_equal(np.asarray(ungated.scene.gates), np.ones_like(gates))
 
     obs = frames[2][None]
     current = jnp.asarray(truth[2], jnp.float32)
-    dyn = model.init_dynamics(current)
+    dyn = model.init_state(current)
     wrist = current[WRIST][None]
-    got = float(jax.jit(model.score, static_argnums=0)(2, wrist, current, dyn, obs)[0][0])
+    ctx = JointContext(2, current, None, None, dyn, obs)
+    got = float(jax.jit(lambda x: model.score(ctx, x))(wrist)[0][0])
     which = table.of_factor(WRIST)
     per = jax.jit(model._view_scores, static_argnums=0)(which, current, obs, dyn)[:, 0]
     cost = 0.0
@@ -369,4 +376,4 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
         t = table.terms[i]
         s = float(per[k])
         cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)
-    assert got == pytest.approx(-settings.likelihood_scale * cost, rel=1e-4, abs=1e-3)
+    assert got == pytest.approx(-settings.likelihood.scale * cost, rel=1e-4, abs=1e-3)

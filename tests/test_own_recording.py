@@ -10,7 +10,8 @@ import numpy as np
 
 from hjm_jax.app.cli import main
 from hjm_jax.data.calibration import project_points
-from hjm_jax.data.files import load_camera, read_joint_csv
+from hjm_jax.data.camera_files import load_camera
+from hjm_jax.data.files import read_joint_csv
 from hjm_jax.joints import joint_names
 from hjm_jax.scenes.board import Board, board_poses, write_board_videos
 

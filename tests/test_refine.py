@@ -10,10 +10,11 @@ import pytest
 from helpers import SPEC_CAMERA, count_compiles, rendered_views
 
 import hjm_jax as hjm
-from hjm_jax.arm import appearance, likelihood
+from hjm_jax.arm import appearance, regions, terms, views
 from hjm_jax.arm.model import ArmModel, make_scene
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.calibration import camera_from_dict
+from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain
 from hjm_jax.settings import SEED_TERMS, Settings
 
@@ -49,11 +50,11 @@ def test_view_scores_are_each_views_own_scores_weighted(three_views):
     weights = np.array([0.5, 1.0, 2.0])
     model = _model(s, frames, cams, truth[0], weights)
     which = tuple(range(len(model.table.terms)))
-    dyn = model.init_dynamics(jnp.asarray(truth[0], jnp.float32))
+    dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
     per_view = np.asarray(jax.jit(lambda p: model._view_scores(which, p, frames, dyn))(pose))
     for v in range(3):
         one = _model(s, frames[v : v + 1], cams[v : v + 1], truth[0])
-        one_dyn = one.init_dynamics(jnp.asarray(truth[0], jnp.float32))
+        one_dyn = one.init_state(jnp.asarray(truth[0], jnp.float32))
         obs = frames[v : v + 1]
         got = np.asarray(
             jax.jit(lambda p, one=one, d=one_dyn, obs=obs: one._scores(which, p, obs, d))(pose)
@@ -63,20 +64,21 @@ def test_view_scores_are_each_views_own_scores_weighted(three_views):
         np.testing.assert_allclose(np.asarray(model.scene.gates[v]), gates, atol=1e-6)
         prior = np.array([t.region == "flexion" for t in model.table.terms])
         np.testing.assert_allclose(np.where(prior, 1.0, gates) * per_view[:, v], got, atol=1e-5)
-    terms = model.table.terms
-    reduced = np.asarray(likelihood.reduce_views(terms, jnp.asarray(per_view), weights))
-    for i, t in enumerate(terms):
+    table_terms = model.table.terms
+    reduced = np.asarray(terms.reduce_views(table_terms, jnp.asarray(per_view), weights))
+    for i, t in enumerate(table_terms):
         want = per_view[i, 0] if t.region == "flexion" else per_view[i] @ weights
         assert reduced[i] == pytest.approx(want, abs=1e-5)
 
 
 def test_fold_with_per_term_weights_matches_broadcast_view_weights():
-    terms = Settings().terms
+    table_terms = Settings().likelihood.terms
     rng = np.random.default_rng(0)
-    scores = jnp.asarray(rng.uniform(0, 1, (5, len(terms))), jnp.float32)
+    scores = jnp.asarray(rng.uniform(0, 1, (5, len(table_terms))), jnp.float32)
     w = jnp.asarray([0.5, 1.5], jnp.float32)
-    a = likelihood.fold(terms, scores, w, jnp.asarray(20.0))
-    b = likelihood.fold(terms, scores, jnp.broadcast_to(w, (len(terms), 2)), jnp.asarray(20.0))
+    a = terms.fold(table_terms, scores, w, jnp.asarray(20.0))
+    per_term = jnp.broadcast_to(w, (len(table_terms), 2))
+    b = terms.fold(table_terms, scores, per_term, jnp.asarray(20.0))
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
 
@@ -84,12 +86,12 @@ def test_fold_with_per_term_weights_matches_broadcast_view_weights():
 def test_share_views_keeps_each_terms_total_and_one_view_unchanged():
     u = jnp.asarray([1.0, 2.0, 1.0])
     seen = jnp.asarray([[1.0, 0.5, 0.0], [0.0, 0.0, 0.0], [0.2, 0.2, 0.2]])
-    w = np.asarray(likelihood.share_views(u, seen))
+    w = np.asarray(views.share_views(u, seen))
     np.testing.assert_allclose(w.sum(1), 4.0, rtol=1e-6)
     np.testing.assert_allclose(w[0], [2.0, 2.0, 0.0], rtol=1e-6)  # u*seen = 1, 1, 0, rescaled
     np.testing.assert_allclose(w[1], u)  # seen nowhere: the sequence's weights
     np.testing.assert_allclose(w[2], u, rtol=1e-6)  # seen alike everywhere: unchanged
-    one = np.asarray(likelihood.share_views(jnp.asarray([0.7]), jnp.asarray([[0.1], [0.9]])))
+    one = np.asarray(views.share_views(jnp.asarray([0.7]), jnp.asarray([[0.1], [0.9]])))
     np.testing.assert_allclose(one, 0.7, rtol=1e-6)
 
 
@@ -98,9 +100,10 @@ def _visibility(pose, camera=SPEC_CAMERA):
     cams = stack([camera_from_dict(camera)])
     pose = jnp.asarray(pose, jnp.float32)
     bones = jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1)
-    geometry = likelihood.Geometry(jnp.full((1, 2), 12.0), likelihood.depths(cams, pose))
-    terms = tuple(t for t in s.terms if t.name in ("upper_arm", "hand_disc"))
-    return np.asarray(likelihood.view_visibility(s, terms, cams, pose, geometry, bones))[:, 0]
+    geometry = regions.Geometry(jnp.full((1, 2), 12.0), regions.depths(cams, pose))
+    terms = tuple(t for t in s.likelihood.terms if t.name in ("upper_arm", "hand_disc"))
+    seen = views.view_visibility(s.regions, terms, cams, pose, geometry, bones)
+    return np.asarray(seen)[:, 0]
 
 
 def test_visibility_of_a_limb_side_on_end_on_half_out_and_behind():
@@ -130,9 +133,9 @@ def test_soft_likelihood_gradients_finite_at_borders_degenerate_and_behind(three
     frames, cams, truth = three_views
     model = _model(Settings(), frames, cams, truth[0])
     current = jnp.asarray(truth[0], jnp.float32)
-    dyn = model.init_dynamics(current)
+    dyn = model.init_state(current)
     weights = model.view_weights(model._factor(2)[1], current)
-    ll = model.soft_log_likelihood(2, current, dyn, frames, weights)
+    ll = model.soft_log_likelihood(JointContext(2, current, None, None, dyn, frames), weights)
     grad = jax.jit(jax.grad(ll))
     cam = cams[0]
     centre = -cam.R.T @ cam.t  # camera 0's centre
@@ -160,10 +163,11 @@ def test_refinement_raises_the_soft_likelihood_and_moves_towards_the_truth(three
     s = Settings(refine_steps=8, refine_rate=6.0)
     model = _model(s, frames, cams, truth[0])
     current = jnp.asarray(truth[0], jnp.float32)
-    dyn = model.init_dynamics(current)
+    dyn = model.init_state(current)
     weights = model.view_weights(model._factor(2)[1], current)
-    ll = jax.jit(model.soft_log_likelihood(2, current, dyn, frames, weights))
-    refine = jax.jit(lambda p: model.refine(2, p, current, dyn, frames))
+    ctx = JointContext(2, current, None, None, dyn, frames)
+    ll = jax.jit(model.soft_log_likelihood(ctx, weights))
+    refine = jax.jit(lambda p: model.refine(ctx, p))
     rng = np.random.default_rng(11)
     bone = float(np.linalg.norm(truth[0, 2] - truth[0, 1]))
     closer = 0
@@ -172,8 +176,9 @@ def test_refinement_raises_the_soft_likelihood_and_moves_towards_the_truth(three
         start = truth[0, 2] + 25.0 * d / np.linalg.norm(d)
         start = truth[0, 1] + bone * (start - truth[0, 1]) / np.linalg.norm(start - truth[0, 1])
         start = jnp.asarray(start, jnp.float32)
-        out = refine(start)
+        out, moved = refine(start)
         assert float(ll(out)) >= float(ll(start))
+        assert float(moved) == pytest.approx(float(jnp.linalg.norm(out - start)), abs=1e-4)
         assert float(jnp.linalg.norm(out - current[1])) == pytest.approx(bone, rel=1e-4)
         closer += np.linalg.norm(out - truth[0, 2]) < np.linalg.norm(start - truth[0, 2])
     assert closer >= 9

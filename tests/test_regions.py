@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import hjm_jax as hjm
-from hjm_jax.arm import appearance, likelihood, seeding
+from hjm_jax.arm import appearance, regions, seeding, terms
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.calibration import camera_from_dict, project_points
 from hjm_jax.data.opencv import cv2
@@ -33,10 +33,10 @@ def _frame(a, along, across):
 
 
 def test_disc_samples_are_the_grid_points_within_the_radius():
-    xs, ys, w = likelihood.disc_region(S, UV[1:], WIDTH)
-    r = S.disc_scale * WIDTH
+    xs, ys, w = regions.disc_region(S.regions, UV[1:], WIDTH)
+    r = S.regions.disc_scale * WIDTH
     side = 2 * r
-    g = (np.arange(S.patch_samples) + 0.5) / S.patch_samples - 0.5
+    g = (np.arange(S.regions.patch_samples) + 0.5) / S.regions.patch_samples - 0.5
     gx, gy = np.meshgrid(g * side, g * side)
     inside = gx**2 + gy**2 <= r * r  # brute force over the grid
     assert int(np.sum(np.asarray(w) > 0)) == int(inside.sum())
@@ -45,21 +45,21 @@ def test_disc_samples_are_the_grid_points_within_the_radius():
 
 
 def test_beyond_lies_past_the_child():
-    xs, ys, w = likelihood.beyond_region(S, UV, WIDTH)
+    xs, ys, w = regions.beyond_region(S.regions, UV, WIDTH)
     along, across, length = _frame((xs, ys), None, None)
-    lo, hi = length + 0.5 * WIDTH, length + (0.5 + S.beyond) * WIDTH
+    lo, hi = length + 0.5 * WIDTH, length + (0.5 + S.regions.beyond) * WIDTH
     assert np.all((along > lo - 1e-3) & (along < hi + 1e-3))
-    assert np.all(np.abs(across) <= 0.5 * S.limb_fill * WIDTH + 1e-3)
+    assert np.all(np.abs(across) <= 0.5 * S.regions.limb_fill * WIDTH + 1e-3)
 
 
 def test_flexion_prior_matches_numpy():
     rng = np.random.default_rng(0)
     poses = rng.normal(0, 200, (64, 3, 3))
-    got = np.asarray(jax.vmap(lambda p: likelihood.flexion_prior(S, p))(jnp.asarray(poses)))
+    got = np.asarray(jax.vmap(lambda p: terms.flexion_prior(S.likelihood, p))(jnp.asarray(poses)))
     for p, g in zip(poses, got, strict=True):
         u, f = p[1] - p[0], p[2] - p[1]
         angle = np.degrees(np.arccos(np.clip(u @ f / np.linalg.norm(u) / np.linalg.norm(f), -1, 1)))
-        want = np.radians(max(angle - S.max_flexion, 0.0))
+        want = np.radians(max(angle - S.likelihood.max_flexion, 0.0))
         assert g == pytest.approx(want, abs=2e-3)
     assert np.any(got > 0) and np.any(got == 0)
 
@@ -70,15 +70,19 @@ def test_template_similarity_matches_a_loop():
     ref = np.concatenate([rng.uniform(0, 255, (5, 64, 3)), rng.integers(0, 2, (5, 64, 1))], -1)
     inside = rng.integers(0, 2, (5, 64)).astype(np.float32)
     w = rng.uniform(0.1, 1, 64)
-    got = np.asarray(likelihood.template_similarity(S, c, inside, ref, w))
+    got = np.asarray(terms.template_similarity(S.likelihood.template_std, c, inside, ref, w))
     for r in range(5):
         num = den = 0.0
         for s in range(64):
             k = w[s] * inside[r, s] * ref[r, s, 3]
-            num += k * np.exp(-0.5 * np.sum((c[r, s] - ref[r, s, :3]) ** 2) / S.template_sigma**2)
+            num += k * np.exp(
+                -0.5 * np.sum((c[r, s] - ref[r, s, :3]) ** 2) / S.likelihood.template_std**2
+            )
             den += k
         assert got[r] == pytest.approx(num / den if den else 0.0, rel=1e-4, abs=1e-6)
-    same = likelihood.template_similarity(S, ref[..., :3], np.ones((5, 64)), ref, w)
+    same = terms.template_similarity(
+        S.likelihood.template_std, ref[..., :3], np.ones((5, 64)), ref, w
+    )
     assert np.allclose(np.where(ref[..., 3].sum(-1) > 0, 1.0, 0.0), same, atol=1e-5)
 
 
@@ -107,7 +111,9 @@ def test_measured_width_is_the_drawn_width(bar_px):
     # clip the measurement: prior = bone / 3 * f / z px.
     bones = jnp.full(2, 3.0 * bar_px * z / 500.0)
     frames = appearance.pack_rgb(jnp.asarray(img))[None]
-    widths = likelihood.measure_widths(S, frames, stack([cam]), jnp.asarray(pose), bones)
+    widths = regions.measure_widths(
+        S.regions, S.histogram, frames, stack([cam]), jnp.asarray(pose), bones
+    )
     assert np.all(np.abs(np.asarray(widths) - bar_px) <= 2.0)
 
 
@@ -219,7 +225,8 @@ def test_proposal_densities_integrate_to_one_over_the_sphere():
     img = rng.integers(0, 255, (480, 640, 3)).astype(np.uint8)
     frame = appearance.pack_rgb(jnp.asarray(img))
     reference = jnp.asarray(rng.dirichlet(np.ones(512)), jnp.float32)
-    win = jax.jit(seeding.window, static_argnums=0)(S, one, frame, reference, centre, radius)
+    window = jax.jit(seeding.window, static_argnums=(0, 1))
+    win = window(S.proposal, S.histogram.bins, one, frame, reference, centre, radius)
     u = jnp.asarray(_uniform_on_sphere(rng, np.asarray(centre), 250.0, 400_000), jnp.float32)
     area = 4 * np.pi * 250.0**2
     g = np.exp(np.asarray(jax.jit(seeding.log_density)(one, win, centre, u), np.float64))
@@ -254,11 +261,11 @@ def test_edge_score_is_the_contrast_across_the_sides_and_peaks_on_the_outline():
     def score(x_px):
         x = (x_px - 160.0) * z / 500.0
         pose = jnp.asarray([[x, -600.0, z], [x, 600.0, z], [x, 900.0, z]], jnp.float32)
-        geometry = likelihood.Geometry(jnp.full((1, 2), 16.0), likelihood.depths(cams, pose))
-        return float(likelihood.edge_scores(S, frames, cams, (term,), pose, geometry)[0, 0])
+        geometry = regions.Geometry(jnp.full((1, 2), 16.0), regions.depths(cams, pose))
+        return float(terms.edge_scores(S.regions, frames, cams, (term,), pose, geometry)[0, 0])
 
     contrast = np.linalg.norm(np.array([200, 180, 60]) - np.array([40, 90, 160])) / (255 * 3**0.5)
-    inner, outer = likelihood.edge_points(S, jnp.array([[160.0, 20.0], [160.0, 220.0]]), 16.0)
+    inner, outer = regions.edge_points(S.regions, jnp.array([[160.0, 20.0], [160.0, 220.0]]), 16.0)
     pairs = [
         np.linalg.norm(
             img[int(round(i[1])), int(round(i[0]))].astype(float)
@@ -280,15 +287,18 @@ def test_region_widths_follow_depth_with_several_views_and_not_with_one():
     cam = _bar_camera()
     pose0 = np.array([[0.0, -300.0, 3000.0], [0.0, 0.0, 3100.0], [0.0, 300.0, 3200.0]])
     pose = pose0 - [0.0, 0.0, 1000.0]
-    terms = (S.terms[0], hjm.settings.TERMS["hand_disc"])  # upper arm (joints 0, 1); wrist
+    terms = (
+        S.likelihood.terms[0],
+        hjm.settings.TERMS["hand_disc"],
+    )  # upper arm (joints 0, 1); wrist
     w0 = np.array([16.0, 11.0])
 
     def widths(settings, views):
         cams = stack([cam] * views)
-        depths0 = likelihood.depths(cams, jnp.asarray(pose0, jnp.float32))
-        geometry = likelihood.Geometry(jnp.tile(jnp.asarray(w0, jnp.float32), (views, 1)), depths0)
-        out = likelihood.region_widths(
-            settings, terms, cams, jnp.asarray(pose, jnp.float32), geometry
+        depths0 = regions.depths(cams, jnp.asarray(pose0, jnp.float32))
+        geometry = regions.Geometry(jnp.tile(jnp.asarray(w0, jnp.float32), (views, 1)), depths0)
+        out = regions.region_widths(
+            settings.regions, terms, cams, jnp.asarray(pose, jnp.float32), geometry
         )
         return np.asarray(out)
 
@@ -298,5 +308,5 @@ def test_region_widths_follow_depth_with_several_views_and_not_with_one():
     np.testing.assert_allclose(widths(S, 3), np.tile(followed, (3, 1)), rtol=1e-5)
     np.testing.assert_allclose(widths(S, 1), w0[None], rtol=1e-6)
     np.testing.assert_allclose(widths(hjm.Settings.paper(), 3), np.tile(w0, (3, 1)), rtol=1e-6)
-    no_views = S._replace(width_with_depth_views=False)
+    no_views = S.replace(width_with_depth_views=False)
     np.testing.assert_allclose(widths(no_views, 3), np.tile(w0, (3, 1)), rtol=1e-6)

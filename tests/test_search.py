@@ -12,6 +12,7 @@ from hjm_jax.arm.dynamics import SURPRISE_RATE, init_velocity, update_velocity
 from hjm_jax.arm.model import ArmModel, make_scene
 from hjm_jax.arm.projection import stack
 from hjm_jax.data.calibration import camera_from_dict
+from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import ARM_PARENTS, chain
 from hjm_jax.settings import Settings
 
@@ -61,7 +62,7 @@ def _model(settings, views=1):
 
 
 def _dynamics(model, surprise, mean):
-    state = model.init_dynamics(jnp.asarray(POSE, jnp.float32))
+    state = model.init_state(jnp.asarray(POSE, jnp.float32))
     velocity = state.velocity._replace(
         surprise=jnp.asarray(surprise, jnp.float32), mean=jnp.asarray(mean, jnp.float32)
     )
@@ -90,13 +91,13 @@ def test_motion_proposal_covariance_matches_its_formula(views):
         if views == 1:
             shrink = np.diag([1.0, 1.0, 0.3])
             motion = rot.T @ shrink @ rot @ motion @ rot.T @ shrink @ rot
-        want = np.diag(s.sigma) + motion + 1e-3 * np.eye(3)
+        want = np.diag(s.dynamics.step_variance) + motion + 1e-3 * np.eye(3)
         tril = np.asarray(model.noise_tril(j, dyn))
         np.testing.assert_allclose(tril @ tril.T, want, rtol=1e-4, atol=1e-3)
     fixed = _model(Settings(proposal="fixed"), views)
     np.testing.assert_allclose(
         np.asarray(fixed.noise_tril(2, _dynamics(fixed, surprise, mean))),
-        np.diag(np.sqrt(Settings().sigma)),
+        np.diag(np.sqrt(Settings().dynamics.step_variance)),
     )
 
 
@@ -105,7 +106,7 @@ def test_motion_proposal_is_capped():
     model = _model(s, 3)
     dyn = _dynamics(model, np.broadcast_to(1e6 * np.eye(3), (3, 3, 3)), np.zeros((3, 3)))
     tril = np.asarray(model.noise_tril(2, dyn))
-    added = np.trace(tril @ tril.T) - np.sum(s.sigma)
+    added = np.trace(tril @ tril.T) - np.sum(s.dynamics.step_variance)
     assert added == pytest.approx(3 * 20.0**2, rel=1e-3)
 
 
@@ -116,7 +117,8 @@ def test_perturb_draws_the_covariance_it_claims():
     model = _model(Settings(proposal="motion"), 1)
     dyn = _dynamics(model, np.stack([_spd(rng) for _ in range(3)]), rng.normal(0, 20, (3, 3)))
     x = jnp.broadcast_to(jnp.asarray(POSE[0], jnp.float32), (20_000, 3))
-    drawn = np.asarray(model.perturb(jax.random.PRNGKey(0), 0, x, None, 1.5, dyn))
+    ctx = JointContext(0, jnp.asarray(POSE, jnp.float32), None, None, dyn, None)
+    drawn = np.asarray(model.perturb(jax.random.PRNGKey(0), ctx, x, 1.5))
     tril = np.asarray(model.noise_tril(0, dyn))
     want = 1.5**2 * tril @ tril.T
     got = np.cov((drawn - POSE[0]).T)
@@ -139,9 +141,10 @@ def test_wide_draws_are_a_share_of_the_prior_with_several_views_only(views):
     means = jnp.broadcast_to(jnp.asarray(POSE[2], jnp.float32), (n, 3))
     parent = jnp.broadcast_to(jnp.asarray(POSE[1], jnp.float32), (n, 3))
     key = jax.random.PRNGKey(4)
-    narrow = np.asarray(model.perturb(key, 2, means, parent, 1.0, dyn))
     current = jnp.asarray(POSE, jnp.float32)
-    x, correction = model.propose(key, 2, means, parent, 1.0, current, dyn, None)
+    ctx = JointContext(2, current, parent, parent, dyn, None)
+    narrow = np.asarray(model.perturb(key, ctx, means, 1.0))
+    x, correction = model.propose(key, ctx, means, 1.0)
     x = np.asarray(x)
     np.testing.assert_array_equal(np.asarray(correction), 0.0)
     moved = np.any(x != narrow, axis=1)

@@ -8,7 +8,7 @@ from test_io import make_folder
 import hjm_jax as hjm
 from hjm_jax.app.cli import build_parser, main
 from hjm_jax.errors import InputError
-from hjm_jax.settings import TERMS, Recovery, Settings
+from hjm_jax.settings import TERMS, Histogram, Recovery, Search, Settings
 from hjm_jax.settings_file import settings_from_dict, settings_to_toml
 
 
@@ -34,20 +34,85 @@ def test_every_field_round_trips_through_toml(tmp_path):
         assert hjm.load_settings(_write(tmp_path, settings_to_toml(default))) == default
 
 
-def test_names_presets_and_tables(tmp_path):
+def test_component_tables_presets_and_terms(tmp_path):
     text = """
 preset = "paper"
+[search]
 layers = 2
-mode_bandwidth = 25        # an int where a float is expected is fine
+[estimator]
+bandwidth = 25             # an int where a float is expected is fine
+[likelihood]
 terms = ["upper_arm", {name = "fore", region = "limb", joints = [1, 2], factors = [2]}]
 [recovery]
 after = 4
 """
     s = hjm.load_settings(_write(tmp_path, text))
-    assert s.layers == 2 and s.mode_bandwidth == 25.0 and isinstance(s.mode_bandwidth, float)
-    assert s.estimator == "mean" and s.image_fraction == 0.0  # the paper preset underneath
-    assert [t.name for t in s.terms] == ["upper_arm", "fore"] and s.terms[1].joints == (1, 2)
+    assert s.search.layers == 2 and s.estimator.bandwidth == 25.0
+    assert isinstance(s.estimator.bandwidth, float)
+    # The paper preset underneath.
+    assert s.estimator.kind == "mean" and s.proposal.shape == "fixed"
+    terms = s.likelihood.terms
+    assert [t.name for t in terms] == ["upper_arm", "fore"] and terms[1].joints == (1, 2)
     assert s.recovery == Recovery(after=4)
+
+
+def test_the_flat_names_of_earlier_files_still_load(tmp_path):
+    """Earlier versions' files named every field at the top level (and `[[terms]]` tables):
+    they give the same settings as the component form."""
+    flat = """
+preset = "paper"
+layers = 2
+mode_bandwidth = 25
+sigma = [10.0, 20.0, 30.0]
+histogram = "soft"
+proposal = "motion"
+likelihood_scale = 7.5
+lost_similarity = 0.2
+width_with_depth_views = true
+[recovery]
+after = 4
+[[terms]]
+name = "upper_arm"
+region = "limb"
+joints = [0, 1]
+factors = [0, 1]
+"""
+    components = """
+preset = "paper"
+[search]
+layers = 2
+[estimator]
+bandwidth = 25
+[dynamics]
+step_variance = [10.0, 20.0, 30.0]
+[histogram]
+kind = "soft"
+[proposal]
+shape = "motion"
+[likelihood]
+scale = 7.5
+terms = ["upper_arm"]
+[regions]
+follow_depth = true
+[recovery]
+after = 4
+lost_similarity = 0.2
+"""
+    old = hjm.load_settings(_write(tmp_path, flat))
+    assert old == hjm.load_settings(_write(tmp_path, components))
+    assert old.histogram.kind == "soft" and old.dynamics.step_variance == (10.0, 20.0, 30.0)
+    assert old.recovery == Recovery(after=4, lost_similarity=0.2)
+
+
+def test_flat_names_in_python_match_the_components():
+    assert Settings(bins=6, layers=2) == Settings(histogram=Histogram(bins=6), search=Search(2))
+    assert Settings().replace(histogram="soft").histogram.kind == "soft"
+    assert Settings().replace(histogram=Histogram(bins=4)).histogram == Histogram(bins=4)
+    assert Settings.paper(layers=3).search.layers == 3
+    with pytest.raises(InputError, match="'layerz'"):
+        Settings().replace(layerz=2)
+    with pytest.raises(ValueError):
+        Settings()._replace(bins=6)  # the tuple's own method takes components only
 
 
 @pytest.mark.parametrize(
@@ -59,11 +124,16 @@ after = 4
         ("measure_width = 1", "measure_width must be true or false"),
         ("sigma = [1.0, 2.0]", "sigma must be a list of 3"),
         ("estimator = 3", "estimator must be a string"),
-        ('estimator = "median"', "settings.estimator"),
-        ("layers = 0", "settings.layers"),
+        ('estimator = "median"', "settings.estimator.kind"),
+        ("layers = 0", "settings.search.layers"),
         ('terms = ["upper_arm", "elbo_disc"]', "'elbo_disc'"),
         ('terms = [{name = "x", region = "limb", joints = [1, 2]}]', "'factors'"),
         ("[recovery]\nafterr = 3", "recovery.afterr"),
+        ("[histogram]\nbins = 0", "settings.histogram.bins"),
+        ('[histogram]\nkind = "fuzzy"', "settings.histogram.kind"),
+        ("[search]\nlayers = 2.5", "search.layers must be a whole number"),
+        ("bins = 6\n[histogram]\nbins = 5", "histogram.bins is set twice"),
+        ("recovery = 3", "recovery must be a table"),
         ('preset = "fast"', "preset"),
         ("layers = ", "not valid TOML"),
     ],
@@ -105,7 +175,7 @@ def test_every_option_has_help_that_shows_its_default():
 def test_config_and_dry_run_through_the_cli(tmp_path, capsys, scene_sequence):
     frames, cam, truth = scene_sequence
     seq = make_folder(tmp_path / "seq", frames[:4], cam, truth[:4])
-    config = _write(tmp_path, "layers = 2\ndrift = 0.0\n")
+    config = _write(tmp_path, "[search]\nlayers = 2\n[appearance]\ndrift = 0.0\n")
     out = tmp_path / "t.csv"
     argv = ["track", str(seq), "--config", str(config), "--particles", "30", "--dry-run"]
     assert main(argv + ["--out", str(out)]) == 0

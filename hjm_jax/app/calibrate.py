@@ -24,12 +24,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, project_points, rodrigues
+from hjm_jax.data.calibration import Board, Camera, project_points, rodrigues
 from hjm_jax.data.camera_files import write_camera, write_group
 from hjm_jax.data.files import atomic_output, check_output_folder
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
-from hjm_jax.scenes.board import Board
 
 MAX_SCANNED = 300  # frames of each input searched for the board (spread over it)
 

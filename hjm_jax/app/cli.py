@@ -12,7 +12,7 @@ import warnings
 from collections.abc import Sequence as Seq
 from pathlib import Path
 
-from hjm_jax.data.files import writable
+from hjm_jax.data.files import output_file
 from hjm_jax.errors import InputError
 
 EXIT_BAD_INPUT = 2
@@ -81,7 +81,7 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="SETTINGS.toml",
-        help="filter settings: any field of hjm.Settings by name (README: Settings files)",
+        help="filter settings: one table per component of hjm.Settings (docs/settings.md)",
     )
 
 
@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the complete tracks already in DIR and track only the rest",
     )
-    g = p.add_argument_group("several processes (jax.distributed; see README)")
+    g = p.add_argument_group("several processes (jax.distributed; see docs/batch.md)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
     g.add_argument("--num-processes", type=_whole("--num-processes"), help="processes in all")
     g.add_argument("--process-id", type=_whole("--process-id", 0), help="this process's rank")
@@ -273,23 +273,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("demo", "render, track and evaluate the embedded default")
     p.add_argument("--out", default="hjm-demo", metavar="DIR", help="the folder to write into")
     return parser
-
-
-def output_file(path: str, flag: str, inputs: Seq[Path] = ()) -> Path:
-    """Validate an output file path: its folder exists and is writable, it is not an input."""
-    out = Path(path)
-    parent = out.parent if str(out.parent) else Path(".")
-    if out.is_dir():
-        raise InputError(f"{flag} {out}: is a folder, expected a file name")
-    if not parent.is_dir():
-        raise InputError(f"{flag} {out}: folder {parent} does not exist")
-    if not writable(parent):
-        raise InputError(f"{flag} {out}: folder {parent} is not writable")
-    resolved = out.resolve()
-    for p in inputs:
-        if Path(p).resolve() == resolved:
-            raise InputError(f"{flag} {out}: is one of the inputs; refusing to overwrite it")
-    return out
 
 
 def sequence_inputs(folder: Path) -> list[Path]:
@@ -394,8 +377,9 @@ def cmd_track(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from hjm_jax.data.camera_files import load_camera
     from hjm_jax.data.evaluation import evaluate, format_table
-    from hjm_jax.data.files import load_camera, read_joint_csv
+    from hjm_jax.data.files import read_joint_csv
 
     track = read_joint_csv(args.track, args.arm)
     truth = read_joint_csv(args.truth, args.arm)
@@ -540,7 +524,10 @@ def main(argv: Seq[str] | None = None) -> int:
         if args.command is None:
             raise InputError("a command is needed: " + ", ".join(COMMANDS) + " (see hjm --help)")
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # library warnings never reach the user's terminal
+            # Other libraries' deprecation notices are for developers, not the user's
+            # terminal (SPEC: one line on bad input); warnings of our own would still show.
+            for category in (DeprecationWarning, PendingDeprecationWarning, FutureWarning):
+                warnings.filterwarnings("ignore", category=category)
             return COMMANDS[args.command](args)
     except InputError as e:
         print(f"hjm: {str(e).splitlines()[0] if str(e) else 'bad input'}", file=sys.stderr)

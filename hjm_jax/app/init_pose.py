@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from hjm_jax.data.calibration import Camera
-from hjm_jax.data.files import read_json, write_json
+from hjm_jax.data.files import output_file, read_json, write_json
 from hjm_jax.data.geometry import ray, ray_sphere, reproject, triangulate
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
@@ -154,7 +154,6 @@ def recording_files(seq: Path) -> list[Path]:
 
 
 def run(args: Any) -> int:
-    from hjm_jax.app.cli import output_file
     from hjm_jax.data.sequence import load_cameras
 
     if not args.pixels:

@@ -166,7 +166,9 @@ def soft_assignment(
     cdf = 0.5 * (1.0 + lax.erf(z * (0.5**0.5)))
     ones = jnp.ones_like(values)[:, None]
     cdf = jnp.concatenate([jnp.zeros_like(ones), cdf, ones], axis=1)
-    return cdf[:, 1:] - cdf[:, :-1]
+    # erf's rounding can put two neighbouring CDF values an ulp out of order: a share is
+    # never negative.
+    return jnp.maximum(cdf[:, 1:] - cdf[:, :-1], 0.0)
 
 
 def soft_histogram(

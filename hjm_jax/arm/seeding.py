@@ -26,6 +26,7 @@ from jaxtyping import Array, Float, PRNGKeyArray, UInt32
 from hjm_jax.arm import appearance
 from hjm_jax.arm.projection import project
 from hjm_jax.data.calibration import Camera
+from hjm_jax.settings import Proposal
 
 
 class Window(NamedTuple):
@@ -71,7 +72,8 @@ def ray_sphere(origin, direction, centre, radius):
 
 
 def window(
-    settings,
+    proposal: Proposal,
+    bins: int,
     camera: Camera,
     frame: UInt32[Array, "height width"],
     reference: Float[Array, " cells"],
@@ -82,9 +84,9 @@ def window(
 
     Each cell's score is the mean over a 3x3 pattern of its pixels of sqrt(reference bin)
     (the back-projection of the reference histogram); log-probabilities are
-    `image_sharpness` x score, normalised over the cells whose centre ray meets the sphere.
+    `proposal.image_sharpness` x score, normalised over the cells whose centre ray meets the sphere.
     """
-    grid = settings.image_grid
+    grid = proposal.image_grid
     c_uv, _ = project(camera, centre)
     z = jnp.maximum(jnp.dot(camera.R[2], centre) + camera.t[2], 1.0)
     reach = 1.1 * radius * camera.K[0, 0] / z
@@ -99,7 +101,7 @@ def window(
     ys = cy[..., None] + py.reshape(-1)
     size = jnp.stack([camera.width, camera.height])
     words, inside = appearance.sample_words(frame, size, xs.reshape(-1), ys.reshape(-1))
-    bins = appearance.word_bins(words, settings.bins)
+    bins = appearance.word_bins(words, bins)
     value = jnp.where(inside, jnp.sqrt(reference[bins]), 0.0).reshape(grid, grid, 9).mean(-1)
 
     def meets(u, v):
@@ -107,7 +109,7 @@ def window(
         return ray_sphere(o, d, centre, radius)[2]
 
     ok = jax.vmap(jax.vmap(meets))(cx, cy) & (value > 0)
-    logits = jnp.where(ok, settings.image_sharpness * value, -jnp.inf)
+    logits = jnp.where(ok, proposal.image_sharpness * value, -jnp.inf)
     norm = jax.nn.logsumexp(jnp.where(ok, logits, -1e30))
     return Window(origin, step, jnp.where(ok, logits - norm, -jnp.inf))
 

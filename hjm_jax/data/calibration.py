@@ -169,3 +169,17 @@ def as_camera(camera: Any, where: str = "camera") -> Camera:
     if isinstance(camera, Camera):
         return camera_from_dict(camera.to_dict(), where)
     return camera_from_dict(camera, where)
+
+
+class Board(NamedTuple):
+    """A checkerboard: `cols` x `rows` inner corners, squares of `square` mm. Its frame has
+    the first inner corner at the origin, x along a row, y down the columns, the board in z=0."""
+
+    cols: int
+    rows: int
+    square: float
+
+    def corners(self) -> np.ndarray:
+        """(rows * cols, 3) inner corners in the board's frame, in OpenCV's detection order."""
+        r, c = np.mgrid[0 : self.rows, 0 : self.cols]
+        return np.stack([c.ravel(), r.ravel(), np.zeros(r.size)], 1) * self.square

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from hjm_jax.data.calibration import Camera, camera_from_dict
+from hjm_jax.data.files import atomic_output, atomic_path, read_json, read_toml, write_json
 from hjm_jax.errors import InputError
 
 OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
@@ -44,7 +45,6 @@ def load_camera(path: str | os.PathLike, size: tuple[int, int] | None = None) ->
 
     `size` (width, height) fills in an OpenCV file's missing image size.
     """
-    from hjm_jax.data.files import read_json
 
     path = Path(path)
     if path.suffix.lower() in OPENCV_SUFFIXES:
@@ -150,7 +150,6 @@ def _five(dist: np.ndarray, path: Path) -> list[float]:
 
 def read_group(path: str | os.PathLike) -> list[tuple[str, dict]]:
     """(name, camera.json dict) per camera of an aniposelib calibration.toml, in file order."""
-    from hjm_jax.data.files import read_toml
 
     path = Path(path)
     data = read_toml(path)
@@ -226,7 +225,6 @@ def sequence_cameras(
 
 def write_camera(path: str | os.PathLike, camera: Camera) -> None:
     """Write one view as camera.json or, by suffix, OpenCV FileStorage YAML/XML; atomically."""
-    from hjm_jax.data.files import atomic_path, write_json
 
     path = Path(path)
     if path.suffix.lower() not in OPENCV_SUFFIXES:
@@ -247,7 +245,6 @@ def write_camera(path: str | os.PathLike, camera: Camera) -> None:
 
 def write_group(path: str | os.PathLike, cameras: list[Camera], names: list[str]) -> None:
     """Write an aniposelib calibration.toml of `cameras` (in order), atomically."""
-    from hjm_jax.data.files import atomic_output
     from hjm_jax.data.opencv import cv2
 
     def row(values) -> str:

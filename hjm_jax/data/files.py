@@ -13,12 +13,12 @@ import re
 import sys
 import tempfile
 from collections.abc import Iterator
+from collections.abc import Sequence as Seq
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
 
@@ -60,14 +60,6 @@ def read_toml(path: str | os.PathLike) -> dict:
         raise InputError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
-
-
-def load_camera(path: str | os.PathLike, size: tuple[int, int] | None = None) -> Camera:
-    """Read and validate one view's calibration: SPEC's camera.json, or OpenCV FileStorage
-    YAML/XML by suffix (`size`, (width, height), fills in a missing image size there)."""
-    from hjm_jax.data import camera_files
-
-    return camera_files.load_camera(path, size)
 
 
 def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.ndarray:
@@ -167,6 +159,23 @@ def writable(folder: Path) -> bool:
     os.close(fd)
     os.unlink(probe)
     return True
+
+
+def output_file(path: str, flag: str, inputs: Seq[Path] = ()) -> Path:
+    """Validate an output file path: its folder exists and is writable, it is not an input."""
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise InputError(f"{flag} {out}: is a folder, expected a file name")
+    if not parent.is_dir():
+        raise InputError(f"{flag} {out}: folder {parent} does not exist")
+    if not writable(parent):
+        raise InputError(f"{flag} {out}: folder {parent} is not writable")
+    resolved = out.resolve()
+    for p in inputs:
+        if Path(p).resolve() == resolved:
+            raise InputError(f"{flag} {out}: is one of the inputs; refusing to overwrite it")
+    return out
 
 
 def umask_mode(directory: bool = False) -> int:

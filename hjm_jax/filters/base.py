@@ -16,8 +16,8 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from hjm_jax.filters.recovery import Recovery
 from hjm_jax.filters.resampling import RESAMPLERS
-from hjm_jax.settings import Recovery
 
 # Log-likelihoods are clipped to +-this, and NaN is read as the lowest value, so one broken
 # particle (or a whole frame of them) can never turn the weights into NaN.
@@ -33,54 +33,72 @@ class Scored(NamedTuple):
     similarity: Float[Array, " particles"]
 
 
+class JointContext(NamedTuple):
+    """What the filter tells a model about joint j in this frame.
+
+    Attributes:
+        j: the joint's index among the tracked joints (a Python int: static).
+        current: (K, D) this frame's estimates of the joints above j, the previous frame's
+            of j and below.
+        parent_prev, parent_now: (P, D) each particle's parent at the previous and this
+            frame (None for a chain root).
+        model_state: the model's carried state (`init_state`).
+        obs: this frame's observation.
+    """
+
+    j: int
+    current: Float[Array, "joints dim"]
+    parent_prev: Float[Array, "particles dim"] | None
+    parent_now: Float[Array, "particles dim"] | None
+    model_state: Any
+    obs: Any
+
+
 class ChainModel(Protocol):
     """Dynamics and likelihood of a chain of K tracked joints (D-dimensional states).
 
     Tracked joints are listed top-down; `parents[j]` is joint j's parent, -1 for a chain root.
-    Arrays: `x` (P, D) particles of one joint; `parent_prev`, `parent_now` (P, D) positions of
-    each particle's parent at the previous and this frame (None for a chain root); `current`
-    (K, D) this frame's estimates of the joints above j and the previous frame's of the rest.
+    The HJM filter asks for one joint's kernels at a time, given a `JointContext`; the naive
+    filter for the whole chain's likelihood. `x` is (P, D): particles of one joint.
     """
 
     parents: tuple[int, ...]
     lost_similarity: Float[Array, ""]  # a best similarity below this flags the joint lost
 
-    def init_dynamics(self, estimates: Float[Array, "joints dim"]) -> Any:
+    def init_state(self, estimates: Float[Array, "joints dim"]) -> Any:
         """The model's carried state at frame 0 (its dynamics, and any appearance model)."""
 
-    def update_dynamics(self, dynamics: Any, estimates: Array, lost: Array, obs: Any) -> Any:
+    def update_state(self, model_state: Any, estimates: Array, lost: Array, obs: Any) -> Any:
         """The carried state after a frame, from its estimates (K, D), lost flags (K,) and
         the frame itself."""
 
-    def predict(
-        self, j: int, x, parent_prev, parent_now, dynamics
-    ) -> Float[Array, "particles dim"]:
+    def predict(self, ctx: JointContext, x) -> Float[Array, "particles dim"]:
         """Deterministic part of joint j's proposal: where each particle is expected to be."""
 
-    def perturb(self, key: PRNGKeyArray, j: int, x, parent_now, spread, dynamics) -> Array:
+    def perturb(self, key: PRNGKeyArray, ctx: JointContext, x, spread) -> Array:
         """Random part of the proposal: noise scaled by `spread` (>= 1 widens it), then any
         constraint (the bone-length sphere). Annealed layers perturb again with less."""
 
     def propose(
-        self, key: PRNGKeyArray, j: int, means, parent_now, spread, current, dynamics, obs
+        self, key: PRNGKeyArray, ctx: JointContext, means, spread
     ) -> tuple[Array, Float[Array, " particles"]]:
         """The first draw of joint j's particles around their predictions `means`, and each
         particle's log(prior / proposal) density ratio (zeros when the draw is `perturb`'s:
         a proposal that looks at the image must correct for it)."""
 
-    def score(self, j: int, x, current, dynamics, obs) -> Scored:
+    def score(self, ctx: JointContext, x) -> Scored:
         """Joint j's factor given its parent, eqs. (4)-(6)."""
 
-    def score_chain(self, x: Float[Array, "particles joints dim"], dynamics, obs) -> Scored:
+    def score_chain(self, x: Float[Array, "particles joints dim"], model_state, obs) -> Scored:
         """The whole chain's likelihood, for the naive filter."""
 
-    def estimate(
-        self, j: int, log_weights: Float[Array, " particles"], x, parent_estimate
-    ) -> Array:
-        """Joint j's estimate from its weighted particles (eq. 10 is their weighted mean)."""
+    def estimate(self, ctx: JointContext, log_weights: Float[Array, " particles"], x) -> Array:
+        """Joint j's estimate from its weighted particles (eq. 10 is their weighted mean);
+        `ctx.current` holds its parent's estimate of this frame."""
 
-    def refine(self, j: int, estimate, current, dynamics, obs) -> Array:
-        """A step after the estimate that sees the frame (identity when off)."""
+    def refine(self, ctx: JointContext, estimate) -> tuple[Array, Float[Array, ""]]:
+        """A kernel after the estimate that sees the frame: the refined estimate and how far
+        it moved (the estimate and 0 when off)."""
 
 
 class FilterState(NamedTuple):
@@ -93,19 +111,19 @@ class FilterState(NamedTuple):
     particles: Float[Array, ...]
     log_weights: Float[Array, ...]
     estimates: Float[Array, "joints dim"]
-    dynamics: Any
+    model_state: Any
     spread: Float[Array, " joints"]
     lost_run: Int[Array, " joints"]
 
 
-def initial_state(particles, log_weights, estimates, dynamics) -> FilterState:
+def initial_state(particles, log_weights, estimates, model_state) -> FilterState:
     """A FilterState with the normal proposal spread and nothing lost."""
     k = estimates.shape[0]
     return FilterState(
         particles,
         log_weights,
         estimates,
-        dynamics,
+        model_state,
         spread=jnp.ones(k, estimates.dtype),
         lost_run=jnp.zeros(k, jnp.int32),
     )
@@ -123,9 +141,10 @@ def update_spread(spread, lost_run, lost, recovery: Recovery):
 class StepInfo(NamedTuple):
     """Per-frame diagnostics, stacked by the scan, never carried.
 
-    Per tracked joint (the naive filter's one particle set reports the same numbers for all):
-    effective sample size, log evidence log p(z_t | z_<t) of the joint's factor, the best
-    particle's log-likelihood and similarity, and whether the joint is flagged lost.
+    Per tracked joint (the naive filter's one particle set reports the same numbers for all
+    but `refined`): effective sample size, log evidence log p(z_t | z_<t) of the joint's
+    factor, the best particle's log-likelihood and similarity, whether the joint is flagged
+    lost, and how far the model's `refine` kernel moved its estimate (mm).
     """
 
     ess: Float[Array, " joints"]
@@ -133,6 +152,7 @@ class StepInfo(NamedTuple):
     max_log_likelihood: Float[Array, " joints"]
     similarity: Float[Array, " joints"]
     lost: Bool[Array, " joints"]
+    refined: Float[Array, " joints"]
 
 
 class Filter(NamedTuple):

@@ -13,6 +13,7 @@ from hjm_jax.filters.base import (
     ChainModel,
     Filter,
     FilterState,
+    JointContext,
     Scored,
     StepInfo,
     best_of,
@@ -23,7 +24,7 @@ from hjm_jax.filters.base import (
     trusted_weights,
     update_spread,
 )
-from hjm_jax.settings import Recovery
+from hjm_jax.filters.recovery import Recovery
 
 
 def make_hjm_filter(
@@ -62,9 +63,9 @@ def make_hjm_filter(
         log_weights = jnp.full(
             (num_joints, num_particles), -jnp.log(float(num_particles)), estimates.dtype
         )
-        return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
+        return initial_state(particles, log_weights, estimates, model.init_state(estimates))
 
-    def _anneal(j, x, base, correction, parent_now, current, state, obs, layer_keys):
+    def _anneal(ctx, x, base, correction, spread, layer_keys):
         """Score, then `layers - 1` annealed layers (soften, resample, perturb with less
         noise, score again), as one loop whose body holds the factor once (it compiles
         once): on the first pass the move is skipped."""
@@ -77,13 +78,13 @@ def make_hjm_filter(
             moved, uniform = resample_particles(
                 select_key, x, soft, resampler=resampler, threshold=float("inf")
             )
-            spread = state.spread[j] * jnp.power(layer_shrink, layer.astype(x.dtype))
-            moved = model.perturb(move_key, j, moved, parent_now, spread, state.dynamics)
+            shrunk = spread * jnp.power(layer_shrink, layer.astype(x.dtype))
+            moved = model.perturb(move_key, ctx, moved, shrunk)
             first = layer == 0
             x = jnp.where(first, x, moved)
             base = jnp.where(first, base, uniform)
             correction = jnp.where(first, correction, 0.0)
-            scored = model.score(j, x, current, state.dynamics, obs)
+            scored = model.score(ctx, x)
             return x, base, scored, correction
 
         n = x.shape[0]
@@ -94,8 +95,7 @@ def make_hjm_filter(
         keys = jax.random.split(key, num_joints)
         # This frame's estimates above joint j, the previous frame's from j on.
         current = state.estimates
-        particles, log_weights = [], []
-        ess, log_evidence, best_ll, best_sim, lost = [], [], [], [], []
+        outs = []
         for j, parent in enumerate(parents):
             resample_key, propose_key = jax.random.split(keys[j])
             x, base = resample_particles(
@@ -110,48 +110,44 @@ def make_hjm_filter(
                 parent_now = jnp.broadcast_to(current[parent], x.shape)
             else:
                 parent_prev = parent_now = None
-            x = model.predict(j, x, parent_prev, parent_now, state.dynamics)
+            ctx = JointContext(j, current, parent_prev, parent_now, state.model_state, obs)
+            x = model.predict(ctx, x)
             # One layer keeps the seed's key stream: its tracks are unchanged by annealing's code.
             layer_keys = (
                 [propose_key] if layers == 1 else jnp.asarray(jax.random.split(propose_key, layers))
             )
-            x, correction = model.propose(
-                layer_keys[0], j, x, parent_now, state.spread[j], current, state.dynamics, obs
-            )
+            x, correction = model.propose(layer_keys[0], ctx, x, state.spread[j])
             if layers == 1:
-                scored = model.score(j, x, current, state.dynamics, obs)
+                scored = model.score(ctx, x)
             else:
                 x, base, scored, correction = _anneal(
-                    j, x, base, correction, parent_now, current, state, obs, layer_keys
+                    ctx, x, base, correction, state.spread[j], layer_keys
                 )
             ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
             logw, log_ev, ess_j = reweight(base, ll + correction)
             logw = trusted_weights(lost_j, base, logw)
-            est = model.estimate(j, logw, x, current[parent] if parent >= 0 else None)
-            est = model.refine(j, est, current, state.dynamics, obs)
+            est, moved = model.refine(ctx, model.estimate(ctx, logw, x))
             current = current.at[j].set(est)
-            for out, value in zip(
-                (particles, log_weights, ess, log_evidence, best_ll, best_sim, lost),
-                (x, logw, ess_j, log_ev, top_ll, top_sim, lost_j),
-                strict=True,
-            ):
-                out.append(value)
-        lost = jnp.stack(lost)
+            outs.append((x, logw, ess_j, log_ev, top_ll, top_sim, lost_j, moved))
+        x, logw, ess, log_ev, top_ll, top_sim, lost, moved = (
+            jnp.stack(v) for v in zip(*outs, strict=True)
+        )
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
-            particles=jnp.stack(particles),
-            log_weights=jnp.stack(log_weights),
+            particles=x,
+            log_weights=logw,
             estimates=current,
-            dynamics=model.update_dynamics(state.dynamics, current, lost, obs),
+            model_state=model.update_state(state.model_state, current, lost, obs),
             spread=spread,
             lost_run=lost_run,
         )
         info = StepInfo(
-            ess=jnp.stack(ess),
-            log_evidence=jnp.stack(log_evidence),
-            max_log_likelihood=jnp.stack(best_ll),
-            similarity=jnp.stack(best_sim),
+            ess=ess,
+            log_evidence=log_ev,
+            max_log_likelihood=top_ll,
+            similarity=top_sim,
             lost=lost,
+            refined=moved,
         )
         return new_state, info
 

@@ -14,6 +14,7 @@ from hjm_jax.filters.base import (
     ChainModel,
     Filter,
     FilterState,
+    JointContext,
     StepInfo,
     best_of,
     initial_state,
@@ -22,7 +23,7 @@ from hjm_jax.filters.base import (
     trusted_weights,
     update_spread,
 )
-from hjm_jax.settings import Recovery
+from hjm_jax.filters.recovery import Recovery
 
 
 def make_naive_filter(
@@ -42,7 +43,7 @@ def make_naive_filter(
         del key
         particles = jnp.broadcast_to(estimates[None], (num_particles, *estimates.shape))
         log_weights = jnp.full((num_particles,), -jnp.log(float(num_particles)), estimates.dtype)
-        return initial_state(particles, log_weights, estimates, model.init_dynamics(estimates))
+        return initial_state(particles, log_weights, estimates, model.init_state(estimates))
 
     def step(key, state, obs):
         resample_key, *propose_keys = jax.random.split(key, num_joints + 1)
@@ -57,27 +58,28 @@ def make_naive_filter(
         for j, parent in enumerate(parents):
             parent_prev = prev[:, parent] if parent >= 0 else None
             parent_now = joints[parent] if parent >= 0 else None
-            x = model.predict(j, prev[:, j], parent_prev, parent_now, state.dynamics)
-            joints.append(
-                model.perturb(propose_keys[j], j, x, parent_now, state.spread[j], state.dynamics)
-            )
+            ctx = JointContext(j, state.estimates, parent_prev, parent_now, state.model_state, obs)
+            x = model.predict(ctx, prev[:, j])
+            joints.append(model.perturb(propose_keys[j], ctx, x, state.spread[j]))
         x = jnp.stack(joints, axis=1)
-        scored = model.score_chain(x, state.dynamics, obs)
+        scored = model.score_chain(x, state.model_state, obs)
         ll, (top_ll, top_sim), lost_all = best_of(scored, model.lost_similarity)
         logw, log_ev, ess = reweight(base, ll)
         # One particle set: the whole arm is lost or found together.
         logw = trusted_weights(lost_all, base, logw)
         lost = jnp.full((num_joints,), lost_all)
-        current = state.estimates
-        for j, parent in enumerate(parents):
-            est = model.estimate(j, logw, x[:, j], current[parent] if parent >= 0 else None)
-            current = current.at[j].set(model.refine(j, est, current, state.dynamics, obs))
+        current, refined = state.estimates, []
+        for j in range(num_joints):
+            ctx = JointContext(j, current, None, None, state.model_state, obs)
+            est, moved = model.refine(ctx, model.estimate(ctx, logw, x[:, j]))
+            current = current.at[j].set(est)
+            refined.append(moved)
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
             log_weights=logw,
             estimates=current,
-            dynamics=model.update_dynamics(state.dynamics, current, lost, obs),
+            model_state=model.update_state(state.model_state, current, lost, obs),
             spread=spread,
             lost_run=lost_run,
         )
@@ -88,6 +90,7 @@ def make_naive_filter(
             max_log_likelihood=every(top_ll),
             similarity=every(top_sim),
             lost=lost,
+            refined=jnp.stack(refined),
         )
         return new_state, info
 

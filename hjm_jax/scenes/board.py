@@ -9,27 +9,12 @@ images carry exactly the distortion the camera's model says.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, rodrigues
+from hjm_jax.data.calibration import Board, Camera, rodrigues
 from hjm_jax.data.geometry import normalised
 from hjm_jax.scenes.synth import look_at
-
-
-class Board(NamedTuple):
-    """A checkerboard: `cols` x `rows` inner corners, squares of `square` mm. Its frame has
-    the first inner corner at the origin, x along a row, y down the columns, the board in z=0."""
-
-    cols: int
-    rows: int
-    square: float
-
-    def corners(self) -> np.ndarray:
-        """(rows * cols, 3) inner corners in the board's frame, in OpenCV's detection order."""
-        r, c = np.mgrid[0 : self.rows, 0 : self.cols]
-        return np.stack([c.ravel(), r.ravel(), np.zeros(r.size)], 1) * self.square
 
 
 def pixel_rays(camera: Camera, supersample: int = 3) -> np.ndarray:

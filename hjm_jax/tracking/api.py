@@ -70,8 +70,8 @@ def track_batch(
     Why several programs at once rather than one wide one: on a CPU, XLA spreads one
     program over its thread pool but gains nothing from the second core at these sizes
     (one sequence runs as fast pinned to one core), and a wider program (a map over a
-    batch axis) only adds copies; two or more programs at once use every core (measured:
-    README, benchmarks/batch.py). On accelerators, the threads overlap decoding.
+    batch axis) only adds copies; two or more programs at once use every core
+    (docs/records/2026-12-14-batch-design.md). On accelerators, the threads overlap decoding.
     """
     seqs = list(seqs)
     if not seqs:

@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjm_jax.arm import likelihood
+from hjm_jax.arm import terms
 from hjm_jax.arm.projection import on_device, stack
+from hjm_jax.arm.scene import scoring
 from hjm_jax.data.sequence import Sequence
 from hjm_jax.errors import InputError
 from hjm_jax.settings import Settings
@@ -24,23 +25,14 @@ from hjm_jax.tracking.options import resolve
 
 @functools.partial(jax.jit, static_argnames=("settings", "chain"))
 def _frame_scores(frame, poses, scene, *, settings, chain):
-    table = likelihood.term_table(settings, chain)
-    which = tuple(range(len(table.terms)))
+    score_with = scoring(settings, chain)
+    which = tuple(range(len(score_with.table.terms)))
+    evidence = terms.Evidence(
+        frame, scene.cameras, scene.references, scene.templates, scene.geometry
+    )
 
     def one(pose):
-        return likelihood.term_scores(
-            settings,
-            table,
-            which,
-            frame,
-            scene.cameras,
-            scene.references,
-            scene.view_weights,
-            pose,
-            None,
-            scene.geometry,
-            scene.templates,
-        )
+        return terms.term_scores(score_with, which, evidence, pose, scene.view_weights)
 
     return jax.vmap(one)(poses)
 
@@ -56,7 +48,7 @@ def term_scores(
     the filter computes them. Views are summed by
     the sequence's view weights, before the filter's visibility weighting and penalty gates;
     the shoulder template is frame 0's (with one view the filter's follows a travelling
-    body: `Settings.template_drift`).
+    body: `Appearance.template_drift`).
     Returns (term names, {name: (T, terms)})."""
     options = resolve(200, "hjm", root, 0, settings, views=seq.num_views)
     settings, chain = options.settings.static(), options.chain
@@ -84,5 +76,5 @@ def term_scores(
         )
         out.append(np.asarray(scores))
     scores = np.stack(out, axis=1)
-    table = likelihood.term_table(settings, chain)
+    table = scoring(settings, chain).table
     return tuple(t.name for t in table.terms), {n: scores[i] for i, n in enumerate(names)}

@@ -53,8 +53,9 @@ def check_options(particles: Any, method: str, root: str, seed: Any = 0) -> int:
 def memory_needed(particles: int, method: str, root: str, settings: Settings, views: int) -> int:
     """Rough peak bytes of one filter step: per scored particle, its samples and histogram."""
     k = num_tracked(root)
-    samples = max(settings.samples_along * settings.samples_across, settings.patch_samples**2)
-    per_particle = views * (samples * 4 * 3 * 4 * 3 + settings.num_bins * 4 * 3)
+    r = settings.regions
+    samples = max(r.samples_along * r.samples_across, r.patch_samples**2)
+    per_particle = views * (samples * 4 * 3 * 4 * 3 + settings.histogram.num_cells * 4 * 3)
     if method == "naive":
         scored = min(particles**k, settings.block_size)
         carried = particles**k * k * 3 * 4 * 8
@@ -114,11 +115,11 @@ def resolve(
     check_positive_whole("chunk_size", chunk_size)
     check_memory(particles * at_once, method, root, settings, views)
     tracked = chain(root)
-    scored = {j for t in settings.terms for j in t.factors}
+    scored = {j for t in settings.likelihood.terms for j in t.factors}
     for arm_joint in tracked.tracked:
         if arm_joint not in scored:
             raise InputError(
-                f"settings.terms: no term scores the {JOINTS[arm_joint]} "
+                f"settings.likelihood.terms: no term scores the {JOINTS[arm_joint]} "
                 f"(tracked with --root {root})"
             )
     return RunOptions(particles, method, tracked, int(seed), settings, int(chunk_size))

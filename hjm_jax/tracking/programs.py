@@ -38,15 +38,17 @@ def make_filter(scene: Scene, static: Static) -> Filter:
     model = ArmModel(scene, static.settings, static.chain)
     s = static.settings
     common = dict(
-        resampler=s.resampler, resample_threshold=s.resample_threshold, recovery=s.recovery
+        resampler=s.resampling.method,
+        resample_threshold=s.resampling.threshold,
+        recovery=s.recovery,
     )
     if static.method == "hjm":
         return make_hjm_filter(
             model,
             num_particles=static.num_particles,
-            layers=s.layers,
-            layer_shrink=s.layer_shrink,
-            layer_ess=s.layer_ess,
+            layers=s.search.layers,
+            layer_shrink=s.search.layer_shrink,
+            layer_ess=s.search.layer_ess,
             **common,
         )
     n = static.num_particles ** len(static.chain.tracked)

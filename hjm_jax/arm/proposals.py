@@ -1,0 +1,81 @@
+"""How a joint's particles are drawn around their prediction (`Proposal`).
+
+Eq. (8)'s noise, shaped by the recent motion (`motion_tril`); with several views a share of
+wide draws (the dynamics are that mixture, drawn from itself: no weight correction); and a
+share drawn from the image (ICONDENSATION, `hjm_jax.arm.seeding`), corrected by each
+particle's log(prior / proposal) under the whole mixture (`image_mixture`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray, UInt32
+
+from hjm_jax.arm import seeding
+from hjm_jax.data.calibration import Camera
+from hjm_jax.settings import Proposal
+
+
+def motion_tril(
+    proposal: Proposal,
+    base: Float[Array, "3 3"],
+    relative_mean: Float[Array, " 3"],
+    surprise: Float[Array, "3 3"],
+    rotation: Float[Array, "3 3"],
+    one_view: bool,
+) -> Float[Array, "3 3"]:
+    """Square root of a joint's proposal covariance this frame, before the recovery's
+    spread: eq. (8)'s (`base`, a square root), plus with `shape="motion"` the velocity
+    model's running covariance of recent residuals (`surprise`) and a spread along the
+    predicted relative velocity, their part along the first view's ray (`rotation`'s third
+    row) shrunk with one view, capped at `motion_max` mm std per axis."""
+    if proposal.shape == "fixed":
+        return base
+    mean = relative_mean
+    motion = proposal.motion_gain * surprise + proposal.motion_along**2 * (
+        mean[:, None] * mean[None, :]
+    )
+    if one_view:
+        shrink = jnp.asarray([1.0, 1.0, proposal.motion_depth], jnp.float32)
+        in_camera = rotation @ motion @ rotation.T * shrink[:, None] * shrink[None, :]
+        motion = rotation.T @ in_camera @ rotation
+    cap = 3.0 * proposal.motion_max**2
+    motion = motion * jnp.minimum(1.0, cap / jnp.maximum(jnp.trace(motion), 1e-6))
+    cov = base @ base.T + motion + 1e-3 * jnp.eye(3, dtype=jnp.float32)
+    return jnp.linalg.cholesky(cov)
+
+
+def image_mixture(
+    key: PRNGKeyArray,
+    proposal: Proposal,
+    bins: int,
+    camera: Camera,
+    frame: UInt32[Array, "height width"],
+    reference: Float[Array, " cells"],
+    sphere: tuple[Float[Array, " 3"], Float[Array, ""]],
+    x: Float[Array, "particles 3"],
+    means: Float[Array, "particles 3"],
+    tril: Float[Array, "3 3"],
+    wide: float,
+) -> tuple[Float[Array, "particles 3"], Float[Array, " particles"]]:
+    """The last `image_fraction` of the particles `x` (drawn from the dynamics around
+    `means`, with a share `wide` of them wide) replaced by draws where this view looks like
+    `reference` on the joint's bone sphere, and every particle's log(prior / proposal) under
+    the mixture. Where no cell of the window can be drawn, `x` unchanged and zeros."""
+    centre, radius = sphere
+    num = int(round(proposal.image_fraction * x.shape[0]))
+    win = seeding.window(proposal, bins, camera, frame, reference, centre, radius)
+    drawn = seeding.draw(jax.random.fold_in(key, 1), camera, win, centre, radius, num)
+    usable = jnp.any(jnp.isfinite(win.log_prob))
+    mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
+    log_p = seeding.log_dynamics_density(mixed, means, centre, radius, tril)
+    if wide > 0:
+        wide_tril = proposal.wide_std * jnp.eye(3, dtype=x.dtype)
+        log_w = seeding.log_dynamics_density(mixed, means, centre, radius, wide_tril)
+        log_p = jnp.logaddexp(jnp.log1p(-wide) + log_p, jnp.log(wide) + log_w)
+    log_g = seeding.log_density(camera, win, centre, mixed)
+    r = proposal.image_fraction
+    log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
+    zeros = jnp.zeros(x.shape[0], x.dtype)
+    return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)

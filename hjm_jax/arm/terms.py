@@ -1,0 +1,281 @@
+"""The likelihood as a fold over the table of terms (`Likelihood.terms`).
+
+Each term is scored by its region kind's comparison (`REGION_KINDS[...].compare`): a
+histogram against a reference histogram (Bhattacharyya), a spatial template against frame
+0's colours, the colour contrast across a limb's sides, or a prior on the pose. Every
+histogram region of a hypothesis, across terms and views, is sampled and histogrammed in one
+batched call. The HJM filter's per-joint factor and the naive filter's whole-arm likelihood
+fold the same per-term scores; normaliser and similarity are derived from the table.
+
+Written for one hypothesis (one arm pose); the model `vmap`s it over particles.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, UInt32
+
+from hjm_jax.arm import appearance
+from hjm_jax.arm.regions import (
+    Geometry,
+    edge_pairs,
+    project_pose,
+    region_widths,
+    sample_regions,
+    view_sizes,
+)
+from hjm_jax.data.calibration import Camera
+from hjm_jax.joints import Chain
+from hjm_jax.settings import COMPARES, REGION_KINDS, Histogram, Likelihood, Regions, Term
+
+
+class Table(NamedTuple):
+    """The active terms of a chain, and which reference each one compares with (static)."""
+
+    terms: tuple[Term, ...]
+    references: tuple[Term, ...]  # the distinct reference regions, sampled at frame 0
+    reference_of: tuple[int, ...]  # per term, its index in `references`
+
+    def of_factor(self, arm_joint: int) -> tuple[int, ...]:
+        """Indices of the terms in the HJM factor of `arm_joint`."""
+        return tuple(i for i, t in enumerate(self.terms) if arm_joint in t.factors)
+
+
+def term_table(terms: tuple[Term, ...], chain: Chain) -> Table:
+    """The terms that enter some tracked joint's factor (a term of a fixed shoulder only
+    scores a constant and is left out), with their references."""
+    by_name = {t.name: t for t in terms}
+    terms = tuple(t for t in terms if set(t.factors) & set(chain.tracked) and t.weight > 0)
+    references: list[Term] = []
+    reference_of = []
+    for t in terms:
+        ref = by_name[t.reference] if t.reference else t
+        if ref not in references:
+            references.append(ref)
+        reference_of.append(references.index(ref))
+    return Table(terms, tuple(references), tuple(reference_of))
+
+
+def histograms(regions, histogram, frames, cameras, terms, pose, density, geometry, kind=None):
+    """(T, V, cells) histograms of the terms' regions for one arm pose, and (T, V)
+    visibility (every joint of the region in front of the camera)."""
+    uv, visible = project_pose(cameras, pose)
+    kind = kind or histogram.kind
+    widths = region_widths(regions, terms, cameras, pose, geometry)
+    views, xs, ys, ws = sample_regions(regions, terms, uv, widths, density)
+    sizes = view_sizes(cameras)
+    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    shape = (len(terms), uv.shape[0], -1)
+    hist = _region_histograms(histogram, frames, sizes, views, xs, ys, ws, kind)
+    return hist.reshape(shape), seen
+
+
+def _region_histograms(histogram: Histogram, frames, sizes, views, xs, ys, ws, kind):
+    return appearance.region_histograms(
+        frames,
+        sizes,
+        views,
+        xs,
+        ys,
+        ws,
+        bins=histogram.bins,
+        kind=kind,
+        bandwidth=histogram.bandwidth,
+        interpolation="bilinear" if kind == "soft" else histogram.interpolation,
+    )
+
+
+def template_colours(regions, frames, cameras, terms, pose, geometry):
+    """(T, V, S, 3) colours at the terms' template samples and (T, V, S) inside masks."""
+    uv, _ = project_pose(cameras, pose)
+    widths = region_widths(regions, terms, cameras, pose, geometry)
+    views, xs, ys, _ = sample_regions(regions, terms, uv, widths, 1)
+    sizes = view_sizes(cameras)
+    colours, inside = appearance.region_colours(frames, sizes, views, xs, ys)
+    shape = (len(terms), uv.shape[0], xs.shape[-1])
+    return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
+
+
+def template_kernel(regions: Regions) -> Float[Array, " samples"]:
+    """The template's sample weights (the square's kernel)."""
+    return appearance.square_points(jnp.zeros(2), side=1.0, n=regions.template_samples)[2]
+
+
+def template_similarity(
+    template_std: float,
+    colours: Float[Array, "... samples 3"],
+    inside: Float[Array, "... samples"],
+    reference: Float[Array, "... samples 4"],
+    weights: Float[Array, " samples"],
+) -> Float[Array, "..."]:
+    """Mean over samples seen now and at frame 0 of exp(-|c - c0|^2 / (2 sigma^2)), kernel-
+    weighted; 0 when no sample is seen in both."""
+    d2 = jnp.sum((colours - reference[..., :3]) ** 2, axis=-1)
+    k = weights * inside * reference[..., 3]
+    match = jnp.exp(-0.5 * d2 / (template_std**2))
+    total = jnp.sum(k, axis=-1)
+    return jnp.sum(k * match, axis=-1) / jnp.where(total > 0, total, 1.0)
+
+
+def edge_scores(regions, frames, cameras, terms, pose, geometry):
+    """(T, V) mean colour contrast across each limb's long sides, in [0, 1]: the distance
+    between the colours just inside and just outside each side, over the largest possible
+    (255 sqrt 3). A limb whose outline is in the image has edges there."""
+    uv, visible = project_pose(cameras, pose)
+    widths = region_widths(regions, terms, cameras, pose, geometry)
+    sizes = view_sizes(cameras)
+    num_views = uv.shape[0]
+    out = []
+    for i, t in enumerate(terms):
+        inner, outer = edge_pairs(regions, t, uv, widths[:, i])
+        pts = jnp.concatenate([inner, outer], axis=1)  # (V, 2S, 2)
+        views = jnp.arange(num_views, dtype=jnp.int32)
+        colours, inside = appearance.region_colours(
+            frames, sizes, views, pts[..., 0], pts[..., 1], "nearest"
+        )
+        half = inner.shape[1]
+        diff = jnp.linalg.norm(colours[:, :half] - colours[:, half:], axis=-1) / (255.0 * 3**0.5)
+        ok = (inside[:, :half] & inside[:, half:]).astype(jnp.float32)
+        score = jnp.sum(diff * ok, -1) / jnp.maximum(jnp.sum(ok, -1), 1.0)
+        seen = jnp.all(visible[:, np.asarray(t.joints)], axis=1)
+        out.append(jnp.where(seen, score, 0.0))
+    return jnp.stack(out)
+
+
+def flexion_prior(likelihood: Likelihood, pose: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """Joint limits: how far (radians) the elbow flexes past the human range, 0 within it.
+    The forearm can never fold back through the upper arm."""
+    upper, fore = pose[1] - pose[0], pose[2] - pose[1]
+    cos = jnp.sum(upper * fore) / jnp.sqrt(jnp.sum(upper**2) * jnp.sum(fore**2) + 1e-9)
+    flexion = jnp.arccos(jnp.clip(cos, -1.0 + 1e-6, 1.0 - 1e-6))
+    return jax.nn.relu(flexion - jnp.deg2rad(likelihood.max_flexion))
+
+
+# Priors by name: (likelihood settings, arm pose) -> a penalty, no image.
+PRIORS = {"flexion": flexion_prior}
+
+
+class Scoring(NamedTuple):
+    """How terms are scored (static): the settings they read and the table."""
+
+    regions: Regions
+    histogram: Histogram
+    likelihood: Likelihood
+    table: Table
+
+
+class Evidence(NamedTuple):
+    """What a frame's scores are measured against (traced): the frame's views, their
+    cameras, the reference histograms (V, R, cells) and templates (V, R, S, 4) of the
+    table's references, and the limbs' geometry."""
+
+    frames: UInt32[Array, "views height width"]
+    cameras: Camera
+    references: Float[Array, "views references cells"]
+    templates: Float[Array, "views references samples 4"]
+    geometry: Geometry | None
+
+
+def term_scores(
+    scoring: Scoring,
+    which: tuple[int, ...],
+    evidence: Evidence,
+    pose: Float[Array, "3 3"],
+    view_weights: Float[Array, " views"],
+    kind: str | None = None,
+) -> Float[Array, " terms"]:
+    """Per term of `which`: the view-weighted sum of its similarities (0 in a view where the
+    region's joints are not visible), or a prior's penalty, for one arm pose."""
+    per_view = view_scores(scoring, which, evidence, pose, kind)
+    return reduce_views(tuple(scoring.table.terms[i] for i in which), per_view, view_weights)
+
+
+def view_scores(
+    scoring: Scoring,
+    which: tuple[int, ...],
+    evidence: Evidence,
+    pose: Float[Array, "3 3"],
+    kind: str | None = None,
+) -> Float[Array, "terms views"]:
+    """Per term of `which` and view: its similarity there (0 where the region's joints are not
+    visible); a prior's penalty, which no view sees, in every column. `kind` overrides the
+    histogram kind ("soft" for gradients)."""
+    regions, table, ev = scoring.regions, scoring.table, evidence
+    by_compare = {c: [] for c in COMPARES}
+    for i in which:
+        by_compare[REGION_KINDS[table.terms[i].region].compare].append(i)
+    num_views = ev.cameras.R.shape[0]
+    out = {}
+    if edges := by_compare["edges"]:
+        chosen = tuple(table.terms[i] for i in edges)
+        sim = edge_scores(regions, ev.frames, ev.cameras, chosen, pose, ev.geometry)
+        out.update(zip(edges, sim, strict=True))
+    if templates := by_compare["template"]:
+        chosen = tuple(table.terms[i] for i in templates)
+        colours, inside = template_colours(
+            regions, ev.frames, ev.cameras, chosen, pose, ev.geometry
+        )
+        refs = jnp.swapaxes(
+            ev.templates[:, np.asarray([table.reference_of[i] for i in templates])], 0, 1
+        )
+        kernel = template_kernel(regions)
+        std = scoring.likelihood.template_std
+        sim = template_similarity(std, colours, inside, refs, kernel)
+        out.update(zip(templates, sim, strict=True))
+    if image := by_compare["histogram"]:
+        chosen = tuple(table.terms[i] for i in image)
+        hist, seen = histograms(
+            regions, scoring.histogram, ev.frames, ev.cameras, chosen, pose, 1, ev.geometry, kind
+        )
+        refs = jnp.swapaxes(
+            ev.references[:, np.asarray([table.reference_of[i] for i in image])], 0, 1
+        )
+        sim = jnp.where(seen, appearance.bhattacharyya(hist, refs), 0.0)
+        out.update(zip(image, sim, strict=True))
+    for i in by_compare["prior"]:
+        prior = PRIORS[table.terms[i].region](scoring.likelihood, pose)
+        out[i] = jnp.broadcast_to(prior, (num_views,))
+    return jnp.stack([out[i] for i in which])
+
+
+def reduce_views(
+    terms: tuple[Term, ...],
+    scores: Float[Array, "... terms views"],
+    view_weights: Float[Array, " views"] | Float[Array, "terms views"],
+) -> Float[Array, "... terms"]:
+    """Per term, the view-weighted sum of its per-view scores (`view_scores`); a prior's
+    penalty once, whatever the views' weights."""
+    weights = jnp.broadcast_to(view_weights, (len(terms), scores.shape[-1]))
+    summed = jnp.sum(scores * weights, axis=-1)
+    prior = np.asarray([REGION_KINDS[t.region].compare == "prior" for t in terms])
+    return jnp.where(prior, scores[..., 0], summed) if prior.any() else summed
+
+
+def fold(
+    terms: tuple[Term, ...],
+    scores: Float[Array, "... terms"],
+    view_weights: Float[Array, " views"] | Float[Array, "terms views"],
+    scale: Float[Array, ""],
+) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """(log-likelihood, similarity) of per-term scores (`reduce_views`).
+
+    log p(z | x) = -scale * (sum_sim w (V_w - s) + sum_pen w s), V_w the term's views' total
+    weight; the similarity is the weighted mean over the similarity terms (0 without any).
+    `view_weights` is one weight per view, or per term and view.
+    """
+    totals = jnp.sum(jnp.broadcast_to(view_weights, (len(terms), view_weights.shape[-1])), -1)
+    # Summed term by term, in table order: a few terms, and a fixed order of rounding.
+    total = cost = jnp.zeros(scores.shape[:-1], scores.dtype)
+    norm = jnp.zeros((), scores.dtype)
+    for i, t in enumerate(terms):
+        if t.kind == "similarity":
+            total = total + t.weight * scores[..., i]
+            norm = norm + t.weight * totals[i]
+        else:
+            cost = cost + t.weight * scores[..., i]
+    cost = (norm - total) + cost
+    return -scale * cost, total / jnp.where(norm > 0, norm, 1.0)
