@@ -200,6 +200,10 @@ def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
     )
     first = hjm.track(seq, particles=16, settings=s, seed=0)
     assert np.all(np.isfinite(first.joints))
+    # Refinement reports how far it moved each estimate (frame 0 is the given pose).
+    refined = first.info["refined"]
+    assert refined.shape == first.info["ess"].shape and np.all(refined[0] == 0)
+    assert np.all(refined >= 0) and refined[1:].max() > 0
     with count_compiles() as n:
         again = hjm.track(seq, particles=16, settings=s, seed=1)
     assert n[0] == 0

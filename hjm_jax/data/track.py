@@ -14,7 +14,8 @@ class Track:
 
     `info` holds, per frame and tracked joint (`info["joints"]` names them): `ess`, the
     effective sample size; `log_evidence`; `similarity`, the best particle's mean similarity
-    of its factor's similarity terms; `lost`, whether the joint was flagged lost.
+    of its factor's similarity terms; `lost`, whether the joint was flagged lost; `refined`,
+    how far gradient refinement moved its estimate (mm; 0 with refinement off).
     """
 
     joints: np.ndarray

@@ -219,6 +219,7 @@ def _track(seq, b, estimates, infos, options: RunOptions, timing) -> Track:
         "log_evidence": per_frame("log_evidence", 0.0),
         "similarity": per_frame("similarity", 1.0),
         "lost": per_frame("lost", False).astype(bool),
+        "refined": per_frame("refined", 0.0),
     }
     return Track(
         joints,
