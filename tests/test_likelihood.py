@@ -14,8 +14,9 @@ from helpers import count_compiles, rendered_sequence
 
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, references, regions, terms
-from hjm_jax.arm.model import ArmModel, make_scene
+from hjm_jax.arm.model import ArmModel
 from hjm_jax.arm.projection import stack
+from hjm_jax.arm.scene import make_scene
 from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain
 from hjm_jax.settings import ELBOW, SHOULDER, WRIST, Term

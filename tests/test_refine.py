@@ -11,8 +11,9 @@ from helpers import SPEC_CAMERA, count_compiles, rendered_views
 
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, regions, terms, views
-from hjm_jax.arm.model import ArmModel, make_scene
+from hjm_jax.arm.model import ArmModel
 from hjm_jax.arm.projection import stack
+from hjm_jax.arm.scene import make_scene
 from hjm_jax.data.calibration import camera_from_dict
 from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain

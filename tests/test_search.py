@@ -9,8 +9,9 @@ import pytest
 from helpers import SPEC_CAMERA
 
 from hjm_jax.arm.dynamics import SURPRISE_RATE, init_velocity, update_velocity
-from hjm_jax.arm.model import ArmModel, make_scene
+from hjm_jax.arm.model import ArmModel
 from hjm_jax.arm.projection import stack
+from hjm_jax.arm.scene import make_scene
 from hjm_jax.data.calibration import camera_from_dict
 from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import ARM_PARENTS, chain

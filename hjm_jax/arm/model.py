@@ -23,14 +23,12 @@ from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.arm.proposals import image_mixture, motion_tril
 from hjm_jax.arm.refine import refine
-from hjm_jax.arm.scene import Scene, make_scene, scoring
+from hjm_jax.arm.scene import Scene, scoring
 from hjm_jax.arm.terms import Evidence, fold, reduce_views, template_kernel, view_scores
 from hjm_jax.arm.views import share_views, view_visibility
 from hjm_jax.filters.base import JointContext, Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
 from hjm_jax.settings import Settings
-
-__all__ = ["ArmModel", "ArmState", "Scene", "make_scene"]
 
 
 class ArmState(NamedTuple):

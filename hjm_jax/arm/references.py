@@ -57,7 +57,7 @@ def reference_templates(
     cameras: Camera,
     pose: Float[Array, "3 3"],
     geometry: Geometry | None = None,
-) -> Float[Array, "views references samples 3"]:
+) -> Float[Array, "views references samples 4"]:
     """Frame 0's colours at the samples of each template reference (zeros for the rest):
     (V, R, S, 4), the last channel 1 where the sample was inside the view."""
     num_views = cameras.R.shape[0]

@@ -60,22 +60,27 @@ def term_table(terms: tuple[Term, ...], chain: Chain) -> Table:
     return Table(terms, tuple(references), tuple(reference_of))
 
 
-def histograms(regions, histogram, frames, cameras, terms, pose, density, geometry, kind=None):
+def histograms(
+    regions: Regions,
+    histogram: Histogram,
+    frames,
+    cameras: Camera,
+    terms: tuple[Term, ...],
+    pose,
+    density: int,
+    geometry: Geometry | None,
+    kind: str | None = None,
+):
     """(T, V, cells) histograms of the terms' regions for one arm pose, and (T, V)
-    visibility (every joint of the region in front of the camera)."""
+    visibility (every joint of the region in front of the camera); `kind` overrides
+    `histogram.kind` ("soft" for gradients, always sampled bilinearly)."""
     uv, visible = project_pose(cameras, pose)
     kind = kind or histogram.kind
     widths = region_widths(regions, terms, cameras, pose, geometry)
     views, xs, ys, ws = sample_regions(regions, terms, uv, widths, density)
     sizes = view_sizes(cameras)
     seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
-    shape = (len(terms), uv.shape[0], -1)
-    hist = _region_histograms(histogram, frames, sizes, views, xs, ys, ws, kind)
-    return hist.reshape(shape), seen
-
-
-def _region_histograms(histogram: Histogram, frames, sizes, views, xs, ys, ws, kind):
-    return appearance.region_histograms(
+    hist = appearance.region_histograms(
         frames,
         sizes,
         views,
@@ -87,6 +92,7 @@ def _region_histograms(histogram: Histogram, frames, sizes, views, xs, ys, ws, k
         bandwidth=histogram.bandwidth,
         interpolation="bilinear" if kind == "soft" else histogram.interpolation,
     )
+    return hist.reshape(len(terms), uv.shape[0], -1), seen
 
 
 def template_colours(regions, frames, cameras, terms, pose, geometry):

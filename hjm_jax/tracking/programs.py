@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 
-from hjm_jax.arm.model import ArmModel, Scene, make_scene
+from hjm_jax.arm.model import ArmModel
+from hjm_jax.arm.scene import Scene, make_scene
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import Filter, FilterState, StepInfo, scan_frames
 from hjm_jax.filters.hjm import make_hjm_filter
@@ -87,9 +88,9 @@ def run_chunk(
 
 
 # The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion
-# emitters, which halves its compilation (measured: 0.9-1.2 -> 0.6-0.7 s) for the same
-# numbers bit for bit, in a run of about a millisecond either way. The chunk program keeps
-# them: without, it compiles a second faster but runs 20-45 % slower per frame.
+# emitters, which shortens its compilation for the same numbers bit for bit. The chunk
+# program keeps them: without, it compiles a little faster but runs slower per frame
+# (docs/records/2026-12-16-cost-and-first-call-history.md).
 START_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 start_jit = jax.jit(start, static_argnames="static", compiler_options=START_COMPILER_OPTIONS)
 run_chunk_jit = jax.jit(run_chunk, static_argnames="static", donate_argnames="state")
