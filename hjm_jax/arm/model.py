@@ -10,6 +10,7 @@ particle and `vmap`ped here, at the model's boundary.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -57,6 +58,20 @@ class ArmModel:
         # One view sees little of depth: several settings act differently there.
         self.one_view = scene.references.shape[0] == 1
         self.depth_gain = settings.dynamics.depth_velocity_gain if self.one_view else 1.0
+        self._tracked = jnp.asarray(chain.tracked, jnp.int32)
+        self._parents = jnp.asarray(chain.parents, jnp.int32)
+
+    def _arm_joint(self, j):
+        """Tracked joint j's arm joint: an int for a Python j, traced for a traced one."""
+        return self.chain.tracked[j] if isinstance(j, int) else self._tracked[j]
+
+    def _switch(self, j, method, *operands):
+        """`method(jj, *operands)` for joint j: called directly for a Python j; for a traced
+        one (the HJM filter's loop), a `lax.switch` whose branches each compile once."""
+        if isinstance(j, int):
+            return method(j, *operands)
+        branches = [partial(method, jj) for jj in range(len(self.parents))]
+        return lax.switch(j, branches, *operands)
 
     # The carried state.
 
@@ -153,10 +168,10 @@ class ArmModel:
             return x + mean
         return x + (ctx.parent_now - ctx.parent_prev + mean)
 
-    def noise_tril(self, j: int, state: ArmState) -> Float[Array, "3 3"]:
+    def noise_tril(self, j, state: ArmState) -> Float[Array, "3 3"]:
         """Square root of joint j's proposal covariance this frame, before the recovery's
         spread (`proposals.motion_tril`)."""
-        base = self.scene.root_scale if self.chain.tracked[j] == 0 else self.step_tril
+        base = jnp.where(self._arm_joint(j) == 0, self.scene.root_scale, self.step_tril)
         return motion_tril(
             self.settings.proposal,
             base,
@@ -178,14 +193,15 @@ class ArmModel:
 
     def _onto_sphere(self, ctx: JointContext, x):
         """Eq. (9): points back onto joint j's bone-length sphere (a tracked root: as they are)."""
-        arm_joint = self.chain.tracked[ctx.j]
-        if arm_joint == 0:
+        arm_joint = self._arm_joint(ctx.j)
+        if isinstance(arm_joint, int) and arm_joint == 0:
             return x
-        parent_now = ctx.parent_now
-        if parent_now is None:
-            parent_now = jnp.broadcast_to(self.scene.shoulder, x.shape)
-        radius = self.scene.bones[arm_joint - 1]
-        return jax.vmap(sphere_project, in_axes=(0, 0, None))(x, parent_now, radius)
+        centre = jnp.broadcast_to(self.scene.shoulder, x.shape)  # below a fixed shoulder
+        if ctx.parent_now is not None:
+            centre = jnp.where(ctx.root, centre, ctx.parent_now)
+        radius = self.scene.bones[jnp.maximum(arm_joint - 1, 0)]
+        projected = jax.vmap(sphere_project, in_axes=(0, 0, None))(x, centre, radius)
+        return jnp.where(arm_joint == 0, x, projected)
 
     def propose(self, key: PRNGKeyArray, ctx: JointContext, means, spread):
         """The first layer's draw: `perturb` for most particles; with several views a share
@@ -197,35 +213,42 @@ class ArmModel:
         z = jax.random.normal(key, means.shape, means.dtype)
         x = self._moved(ctx, means, z, spread)
         zeros = jnp.zeros(x.shape[0], x.dtype)
-        arm_joint = self.chain.tracked[ctx.j]
-        if arm_joint == 0:
+        arm_joint = self._arm_joint(ctx.j)
+        if isinstance(arm_joint, int) and arm_joint == 0:
             return x, zeros
         wide = 0.0 if self.one_view else p.wide_fraction
         if wide > 0:
             far = self._onto_sphere(ctx, means + p.wide_std * z)
             pick = jax.random.uniform(jax.random.fold_in(key, 2), (x.shape[0],), x.dtype)
-            x = jnp.where((pick < wide)[:, None], far, x)
+            x = jnp.where(((pick < wide) & (arm_joint != 0))[:, None], far, x)
         image = self._image_term()
         num = int(round(p.image_fraction * x.shape[0]))
-        if image is None or arm_joint != max(image[1].joints) or num == 0:
+        if image is None or num == 0 or max(image[1].joints) not in self.chain.tracked:
             return x, zeros
-        index, _ = image
-        camera = jax.tree.map(lambda a: a[0], self.scene.cameras)
-        reference = ctx.model_state.references[0, self.table.reference_of[index]]
-        tril = spread * self.noise_tril(ctx.j, ctx.model_state)
-        return image_mixture(
-            key,
-            p,
-            self.settings.histogram.bins,
-            camera,
-            ctx.obs[0],
-            reference,
-            self._sphere(arm_joint, ctx.current),
-            x,
-            means,
-            tril,
-            wide,
-        )
+        index, term = image
+        target = max(term.joints)
+
+        def drawn(x):
+            camera = jax.tree.map(lambda a: a[0], self.scene.cameras)
+            reference = ctx.model_state.references[0, self.table.reference_of[index]]
+            tril = spread * self.noise_tril(ctx.j, ctx.model_state)
+            return image_mixture(
+                key,
+                p,
+                self.settings.histogram.bins,
+                camera,
+                ctx.obs[0],
+                reference,
+                self._sphere(target, ctx.current),
+                x,
+                means,
+                tril,
+                wide,
+            )
+
+        if isinstance(arm_joint, int):
+            return drawn(x) if arm_joint == target else (x, zeros)
+        return lax.cond(arm_joint == target, drawn, lambda x: (x, zeros), x)
 
     def _image_term(self):
         """(index, term) in the table of `Proposal.image_term`, None when it is not there."""
@@ -314,7 +337,11 @@ class ArmModel:
         return self._gated(which, share_views(scene.view_weights, seen))
 
     def score(self, ctx: JointContext, x) -> Scored:
-        arm_joint, which, reach = self._factor(ctx.j)
+        """Joint j's factor: its terms differ from joint to joint, so a traced j branches."""
+        return self._switch(ctx.j, self._score_at, ctx, x)
+
+    def _score_at(self, j: int, ctx: JointContext, x) -> Scored:
+        arm_joint, which, reach = self._factor(j)
         current, state = ctx.current, ctx.model_state
 
         def per_view(point):
@@ -360,19 +387,24 @@ class ArmModel:
             point = weighted_mode(log_weights, x, e.bandwidth, e.steps)
         else:
             point = weighted_mean(log_weights, x)
-        arm_joint = self.chain.tracked[ctx.j]
-        if arm_joint == 0 or not e.onto_sphere:
+        arm_joint = self._arm_joint(ctx.j)
+        if not e.onto_sphere or (isinstance(arm_joint, int) and arm_joint == 0):
             return point
-        parent = self.parents[ctx.j]
-        centre = self.scene.shoulder if parent < 0 else ctx.current[parent]
-        return sphere_project(point, centre, self.scene.bones[arm_joint - 1])
+        parent = self.parents[ctx.j] if isinstance(ctx.j, int) else self._parents[ctx.j]
+        centre = jnp.where(parent < 0, self.scene.shoulder, ctx.current[jnp.maximum(parent, 0)])
+        radius = self.scene.bones[jnp.maximum(arm_joint - 1, 0)]
+        return jnp.where(arm_joint == 0, point, sphere_project(point, centre, radius))
 
     def refine(self, ctx: JointContext, estimate):
         """Gradient refinement (`Refinement.steps` > 0) of the joint's estimate on its soft
         likelihood, the views weighted at the estimate (`refine.refine`)."""
         if self.settings.refinement.steps == 0:
             return estimate, jnp.zeros((), estimate.dtype)
-        arm_joint, which, reach = self._factor(ctx.j)
+        return self._switch(ctx.j, self._refine_at, ctx, estimate)
+
+    def _refine_at(self, j: int, ctx: JointContext, estimate):
+        ctx = ctx._replace(j=j)
+        arm_joint, which, reach = self._factor(j)
         at = self._pose_for(arm_joint, estimate, ctx.current, ctx.model_state, reach)
         ll = self.soft_log_likelihood(ctx, self.view_weights(which, at))
         return refine(self.settings.refinement, ll, estimate, self._sphere(arm_joint, ctx.current))

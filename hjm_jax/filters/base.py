@@ -36,22 +36,29 @@ class Scored(NamedTuple):
 class JointContext(NamedTuple):
     """What the filter tells a model about joint j in this frame.
 
+    The HJM filter runs its joints in one loop, so there `j` and `root` are traced scalars
+    and a model whose joints differ in kind branches on `j` (`lax.switch`); the naive filter
+    and direct callers may pass Python values.
+
     Attributes:
-        j: the joint's index among the tracked joints (a Python int: static).
+        j: the joint's index among the tracked joints (an int, or a traced int32 scalar).
         current: (K, D) this frame's estimates of the joints above j, the previous frame's
             of j and below.
         parent_prev, parent_now: (P, D) each particle's parent at the previous and this
-            frame (None for a chain root).
+            frame: None, or zeros, for a chain root.
         model_state: the model's carried state (`init_state`).
         obs: this frame's observation.
+        root: whether j is a chain root (a bool or a traced one; True whenever the parents
+            are None).
     """
 
-    j: int
+    j: int | Int[Array, ""]
     current: Float[Array, "joints dim"]
     parent_prev: Float[Array, "particles dim"] | None
     parent_now: Float[Array, "particles dim"] | None
     model_state: Any
     obs: Any
+    root: bool | Bool[Array, ""] = False
 
 
 class ChainModel(Protocol):

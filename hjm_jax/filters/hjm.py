@@ -40,9 +40,9 @@ def make_hjm_filter(
 ) -> Filter:
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
-    The joints are unrolled at trace time, top-down; each frame they are resampled,
-    propagated, weighted, estimated and refined one after another, so a child sees its
-    parent's estimate of the same frame (eq. 3).
+    The joints run top-down in one loop whose body compiles once (the joint index traced);
+    each frame they are resampled, propagated, weighted, estimated and refined one after
+    another, so a child sees its parent's estimate of the same frame (eq. 3).
 
     With `layers` > 1 each joint's search is annealed (Deutscher et al.'s annealed particle
     filter): after the proposal, `layers - 1` rounds weight the particles by a softened
@@ -91,47 +91,65 @@ def make_hjm_filter(
         blank = Scored(jnp.zeros(n, x.dtype), jnp.zeros(n, x.dtype))
         return lax.fori_loop(0, layers, body, (x, base, blank, correction))
 
+    parent_of = jnp.asarray([max(p, 0) for p in parents], jnp.int32)
+    is_root = jnp.asarray([p < 0 for p in parents])
+
+    def joint(j, key, state, current, obs):
+        """Joint j's update this frame (j traced: the loop body compiles once for all joints)."""
+        resample_key, propose_key = jax.random.split(key)
+        x, base = resample_particles(
+            resample_key,
+            state.particles[j],
+            state.log_weights[j],
+            resampler=resampler,
+            threshold=resample_threshold,
+        )
+        root = is_root[j]
+        # A root's parent terms are zeros (and `root` tells the model which joints are roots).
+        parent_prev = jnp.where(root, 0.0, jnp.broadcast_to(state.estimates[parent_of[j]], x.shape))
+        parent_now = jnp.where(root, 0.0, jnp.broadcast_to(current[parent_of[j]], x.shape))
+        ctx = JointContext(j, current, parent_prev, parent_now, state.model_state, obs, root)
+        x = model.predict(ctx, x)
+        # One layer keeps the seed's key stream: its tracks are unchanged by annealing's code.
+        layer_keys = (
+            [propose_key] if layers == 1 else jnp.asarray(jax.random.split(propose_key, layers))
+        )
+        x, correction = model.propose(layer_keys[0], ctx, x, state.spread[j])
+        if layers == 1:
+            scored = model.score(ctx, x)
+        else:
+            x, base, scored, correction = _anneal(
+                ctx, x, base, correction, state.spread[j], layer_keys
+            )
+        ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
+        logw, log_ev, ess_j = reweight(base, ll + correction)
+        logw = trusted_weights(lost_j, base, logw)
+        est, moved = model.refine(ctx, model.estimate(ctx, logw, x))
+        return est, (x, logw, ess_j, log_ev, top_ll, top_sim, lost_j, moved)
+
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
-        # This frame's estimates above joint j, the previous frame's from j on.
-        current = state.estimates
-        outs = []
-        for j, parent in enumerate(parents):
-            resample_key, propose_key = jax.random.split(keys[j])
-            x, base = resample_particles(
-                resample_key,
-                state.particles[j],
-                state.log_weights[j],
-                resampler=resampler,
-                threshold=resample_threshold,
-            )
-            if parent >= 0:
-                parent_prev = jnp.broadcast_to(state.estimates[parent], x.shape)
-                parent_now = jnp.broadcast_to(current[parent], x.shape)
-            else:
-                parent_prev = parent_now = None
-            ctx = JointContext(j, current, parent_prev, parent_now, state.model_state, obs)
-            x = model.predict(ctx, x)
-            # One layer keeps the seed's key stream: its tracks are unchanged by annealing's code.
-            layer_keys = (
-                [propose_key] if layers == 1 else jnp.asarray(jax.random.split(propose_key, layers))
-            )
-            x, correction = model.propose(layer_keys[0], ctx, x, state.spread[j])
-            if layers == 1:
-                scored = model.score(ctx, x)
-            else:
-                x, base, scored, correction = _anneal(
-                    ctx, x, base, correction, state.spread[j], layer_keys
-                )
-            ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
-            logw, log_ev, ess_j = reweight(base, ll + correction)
-            logw = trusted_weights(lost_j, base, logw)
-            est, moved = model.refine(ctx, model.estimate(ctx, logw, x))
-            current = current.at[j].set(est)
-            outs.append((x, logw, ess_j, log_ev, top_ll, top_sim, lost_j, moved))
-        x, logw, ess, log_ev, top_ll, top_sim, lost, moved = (
-            jnp.stack(v) for v in zip(*outs, strict=True)
+
+        # The joints top-down in a loop: `current` holds this frame's estimates above joint j,
+        # the previous frame's from j on.
+        def body(j, carry):
+            current, outs = carry
+            est, out = joint(j, keys[j], state, current, obs)
+            outs = jax.tree.map(lambda acc, v: acc.at[j].set(v), outs, out)
+            return current.at[j].set(est), outs
+
+        dtype = state.estimates.dtype
+        per_joint = lambda shape, dt=dtype: jnp.zeros((num_joints, *shape), dt)  # noqa: E731
+        n = state.particles.shape[1]
+        outs = (
+            per_joint(state.particles.shape[1:]),
+            per_joint((n,)),
+            *(per_joint(()) for _ in range(4)),
+            per_joint((), jnp.bool_),
+            per_joint(()),
         )
+        current, outs = lax.fori_loop(0, num_joints, body, (state.estimates, outs))
+        x, logw, ess, log_ev, top_ll, top_sim, lost, moved = outs
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
