@@ -125,7 +125,7 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
         state = jax.tree.map(jnp.copy, state0)
         jax.block_until_ready(state)
         t0 = time.perf_counter()
-        out = programs.run_chunk_jit(key, state, chunk, ts, valid, scene, static=static)
+        out = programs.run_chunk_jit(key, state, chunk, None, ts, valid, scene, static=static)
         jax.block_until_ready(out)
         return time.perf_counter() - t0
 

@@ -32,7 +32,7 @@ RESAMPLERS = ("systematic", "stratified", "multinomial")
 VELOCITY_MODELS = ("ar2", "constant", "none")
 INTERPOLATIONS = ("bilinear", "nearest")
 HISTOGRAMS = ("hard", "soft")
-TERM_KINDS = ("similarity", "penalty")
+TERM_KINDS = ("similarity", "penalty", "density")
 ESTIMATORS = ("mode", "mean")
 VIEW_WEIGHTINGS = ("none", "visibility")
 PROPOSALS = ("fixed", "motion")
@@ -45,8 +45,8 @@ class RegionKind(NamedTuple):
         arity: how many arm joints it is drawn from.
         compare: how its samples are scored: "histogram" (Bhattacharyya with a reference
             histogram), "template" (sample by sample with frame 0), "edges" (colour contrast
-            across a limb's sides: no reference) or "prior" (a penalty on the pose itself,
-            no image).
+            across a limb's sides: no reference), "prior" (a penalty on the pose itself,
+            no image) or "keypoint" (a robust density of the joint's 2D detection: no image).
         along_limb: drawn along a limb, so a view that sees the limb end-on sees little of it.
     """
 
@@ -64,10 +64,12 @@ REGION_KINDS = {
     "template": RegionKind(1, "template"),
     "edges": RegionKind(2, "edges", along_limb=True),
     "flexion": RegionKind(3, "prior"),
+    "keypoint": RegionKind(1, "keypoint"),
 }
-COMPARES = ("histogram", "template", "edges", "prior")
+COMPARES = ("histogram", "template", "edges", "prior", "keypoint")
 REGION_JOINTS = {name: kind.arity for name, kind in REGION_KINDS.items()}
 PRIOR_REGIONS = tuple(name for name, kind in REGION_KINDS.items() if kind.compare == "prior")
+KEYPOINT_REGIONS = tuple(n for n, kind in REGION_KINDS.items() if kind.compare == "keypoint")
 # Arm joints, in SPEC's order: the seed's j0, j1, j2.
 SHOULDER, ELBOW, WRIST = 0, 1, 2
 
@@ -163,6 +165,13 @@ TERMS = {
             kind="penalty",
             reference="upper_arm",
         ),
+        # Each joint's own 2D detections, where the sequence has keypoints (a log density in
+        # every view that has them; `Likelihood.keypoint_*`). Without keypoints they are
+        # left out of the table.
+        *(
+            Term(f"{joint}_keypoint", "keypoint", (j,), factors=(j,), weight=3.0, kind="density")
+            for j, joint in enumerate(("shoulder", "elbow", "wrist"))
+        ),
     )
 }
 # The default likelihood (the seed's shoulder patch gives way to the template).
@@ -178,6 +187,9 @@ DEFAULT_TERMS = tuple(
         "flexion",
         "upper_arm_edges",
         "upper_arm_beyond",
+        "shoulder_keypoint",
+        "elbow_keypoint",
+        "wrist_keypoint",
     )
 )
 
@@ -228,6 +240,10 @@ class Proposal(NamedTuple):
             drawn where the first view looks like that term's reference (ICONDENSATION,
             `hjm_jax.arm.seeding`), over `image_grid`^2 cells weighted
             exp(`image_sharpness` * back-projection), importance-corrected; 0: off.
+        keypoint_fraction: where the sequence has keypoints, a share of the elbow's and
+            wrist's particles drawn where their detection's ray (in the view most confident
+            of it) meets the bone sphere, near or far, importance-corrected; 0: off. With
+            keypoints present it takes the place of `image_fraction`.
     """
 
     root_variance_across: float = 40.0
@@ -243,6 +259,7 @@ class Proposal(NamedTuple):
     image_term: str = "hand_disc"
     image_grid: int = 16
     image_sharpness: float = 20.0
+    keypoint_fraction: float = 0.2
 
 
 class Regions(NamedTuple):
@@ -328,7 +345,8 @@ class Likelihood(NamedTuple):
     """The likelihood: the table of terms and its fold (`hjm_jax.arm.likelihood`),
 
         log p(z | x) = -scale * (sum over similarity terms and views of w (1 - similarity)
-                                 + sum over penalty terms and views of w penalty).
+                                 + sum over penalty terms and views of w penalty)
+                       + sum over density terms and views of w log-density.
 
     Attributes:
         terms: the table (`TERMS` by name, or `Term`s of one's own).
@@ -342,6 +360,12 @@ class Likelihood(NamedTuple):
         template_std: the colour difference (grey levels, a std) at which a template sample
             matches exp(-1/2).
         max_flexion: degrees: the elbow's human range ends here (the "flexion" prior).
+        keypoint_std: a keypoint detector's error, mm at the joint's frame-0 depth (in each
+            view std * focal length / depth px, at least 1 px).
+        keypoint_outlier: the density's floor, relative to its peak: a detection farther
+            than about sqrt(-2 log(outlier)) stds is an outlier, whatever its distance.
+        keypoint_swap: the prior probability that a detection of the other arm is this one
+            (detectors swap left and right): the nearer of the two explains a hypothesis.
     """
 
     terms: tuple[Term, ...] = DEFAULT_TERMS
@@ -350,6 +374,9 @@ class Likelihood(NamedTuple):
     view_weighting: str = "visibility"
     template_std: float = 30.0
     max_flexion: float = 155.0
+    keypoint_std: float = 60.0
+    keypoint_outlier: float = 0.01
+    keypoint_swap: float = 0.1
 
 
 class Search(NamedTuple):
@@ -569,14 +596,20 @@ class Settings(_Components):
             ("estimator", "bandwidth"),
             ("likelihood", "template_std"),
             ("likelihood", "scale"),
+            ("likelihood", "keypoint_std"),
+            ("likelihood", "keypoint_outlier"),
         ]
         for component, name in positive:
             if not getattr(getattr(self, component), name) > 0:
                 raise InputError(f"settings.{component}.{name}: must be positive")
+        if not 0 <= lk.keypoint_swap < 1:
+            raise InputError("settings.likelihood.keypoint_swap: must be in [0, 1)")
         if not 0 < r.width_edge < 1:
             raise InputError("settings.regions.width_edge: must be between 0 and 1")
-        if not 0 <= p.image_fraction < 1:
-            raise InputError("settings.proposal.image_fraction: must be in [0, 1)")
+        if not 0 <= p.image_fraction < 1 or not 0 <= p.keypoint_fraction < 1:
+            raise InputError(
+                "settings.proposal.image_fraction and keypoint_fraction: must be in [0, 1)"
+            )
         if not 0 <= p.wide_fraction < 1 or not p.wide_std > 0:
             raise InputError("settings.proposal.wide_fraction must be in [0, 1), wide_std positive")
         if p.image_grid < 2 or not p.image_sharpness >= 0:
@@ -622,8 +655,8 @@ class Settings(_Components):
             where = f"settings.likelihood.terms: {t.name}'s reference {t.reference!r}"
             if t.reference and t.reference not in names:
                 raise InputError(f"{where} is no term")
-            if regions.get(t.reference) in PRIOR_REGIONS:
-                raise InputError(f"{where} is a prior")
+            if regions.get(t.reference) in PRIOR_REGIONS + KEYPOINT_REGIONS:
+                raise InputError(f"{where} scores no image region (a prior or a keypoint)")
         return self._replace(
             dynamics=d._replace(step_variance=tuple(float(v) for v in d.step_variance)),
             likelihood=lk._replace(terms=terms),
@@ -677,6 +710,10 @@ def _check_term(term: Term) -> Term:
         raise InputError(f"{where}: kind must be one of {', '.join(TERM_KINDS)}")
     if term.region in PRIOR_REGIONS and (term.kind != "penalty" or term.reference):
         raise InputError(f"{where}: a prior ({term.region}) is a penalty with no reference")
+    if (term.region in KEYPOINT_REGIONS) != (term.kind == "density") or (
+        term.kind == "density" and term.reference
+    ):
+        raise InputError(f"{where}: a keypoint term is a density with no reference, and only it")
     if not float(term.weight) >= 0:
         raise InputError(f"{where}: weight must be at least 0")
     return term._replace(joints=joints, factors=factors, weight=float(term.weight))

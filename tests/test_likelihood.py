@@ -102,7 +102,11 @@ def test_factors_and_chain_fold_the_table_term_by_term(frames_and_pose, root):
         poses[:, j] = poses[:, j - 1] + d * (bones[j - 1] / np.linalg.norm(d, axis=-1))[:, None]
     tracked = jnp.asarray(poses[:, list(model.chain.tracked)], jnp.float32)
     chain_scored = jax.jit(model.score_chain)(tracked, model.init_state(tracked[0]), obs)
-    active = [t for t in settings.likelihood.terms if set(t.factors) & set(model.chain.tracked)]
+    active = [
+        t
+        for t in settings.likelihood.terms
+        if set(t.factors) & set(model.chain.tracked) and t.region != "keypoint"  # none here
+    ]
     assert [t.name for t in model.table.terms] == [t.name for t in active]
     for p in range(3):
         pose = poses[p].copy()
@@ -143,7 +147,7 @@ def test_bad_terms_are_refused_by_name():
         (Term("x", "blob", (WRIST,), (WRIST,)), "unknown region 'blob'"),
         (Term("x", "flexion", (0, 1, 2), (WRIST,)), "a prior"),
         (Term("x", "flexion", (0, 1, 2), (WRIST,), kind="penalty", reference="forearm"), "prior"),
-        (Term("x", "limb", (ELBOW, WRIST), (WRIST,), reference="flexion"), "is a prior"),
+        (Term("x", "limb", (ELBOW, WRIST), (WRIST,), reference="flexion"), "no image region"),
         (Term("x", "limb", (WRIST,), (WRIST,)), "takes 2 joints"),
         (Term("x", "patch", (WRIST,), (WRIST,), kind="bonus"), "kind must be"),
         (Term("x", "patch", (WRIST,), (WRIST,), reference="nothing"), "is no term"),
@@ -156,7 +160,11 @@ def test_bad_terms_are_refused_by_name():
 def test_a_tracked_joint_without_a_term_is_refused():
     frames, cam, truth = rendered_sequence(3, seed=3)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
-    no_patch = tuple(t for t in hjm.Settings().likelihood.terms if t.name != "shoulder_template")
+    no_patch = tuple(
+        t
+        for t in hjm.Settings().likelihood.terms
+        if t.name not in ("shoulder_template", "shoulder_keypoint")
+    )
     no_patch = tuple(
         t._replace(factors=tuple(f for f in t.factors if f != SHOULDER)) for t in no_patch
     )

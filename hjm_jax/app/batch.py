@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import os
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,8 @@ def run_batch(
     resume: bool = False,
     progress: bool = False,
     group: ProcessGroup = distributed.ONE_PROCESS,
+    skeleton: str | None = None,
+    keypoints: bool = True,
 ) -> int:
     """Track every sequence under `folder` into `out`; returns the exit status (0 or 2).
 
@@ -65,6 +68,8 @@ def run_batch(
     process 0 writes the summary of all of them. With `resume`, a sequence whose track in
     `out` is already complete (one row per frame) is not tracked again; its summary row is
     read off that file, as every row is, so the summary equals an uninterrupted run's.
+    Keypoints beside the views are evidence unless `keypoints` is False (`skeleton`: their
+    order in OpenPose-style JSON).
     """
     from hjm_jax.tracking.options import check_options
 
@@ -81,7 +86,8 @@ def run_batch(
         failed: list[tuple[str, str]] = []
         opts = dict(particles=particles, method=method, root=root, seed=seed, settings=settings)
         try:
-            _track_share(folder, out, mine, arm, batch_size, resume, progress, opts, rows, failed)
+            load = partial(load_sequence, arm=arm, skeleton=skeleton, keypoints=keypoints)
+            _track_share(folder, out, mine, load, batch_size, resume, progress, opts, rows, failed)
         except KeyboardInterrupt:
             print(
                 f"hjm batch: interrupted; {len(rows)} of {len(mine)} tracks written "
@@ -141,20 +147,20 @@ def _summary_row(name: str, path: Path, seq, arm: str):
     )
 
 
-def _track_share(folder, out, share, arm, batch_size, resume, progress, opts, rows, failed):
+def _track_share(folder, out, share, load, batch_size, resume, progress, opts, rows, failed):
     """Load, track and write `share` ((name, folder) pairs), adding to `rows` (written,
     to summarise) and `failed` as it goes."""
     loaded = []
     for name, d in share:
         try:
-            seq = load_sequence(d, arm=arm)
+            seq = load(d)
         except InputError as e:
             failed.append((name, str(e)))
             print(f"hjm: {e}", file=sys.stderr)
             continue
         path = output_path(folder, d, out)
-        if resume and complete_track(path, seq, arm) is not None:
-            rows.append(_summary_row(name, path, seq, arm))
+        if resume and complete_track(path, seq, seq.arm) is not None:
+            rows.append(_summary_row(name, path, seq, seq.arm))
             continue
         loaded.append((name, d, seq))
     out.mkdir(parents=True, exist_ok=True)
@@ -193,7 +199,7 @@ def _track_share(folder, out, share, arm, batch_size, resume, progress, opts, ro
                 path = output_path(folder, d, out)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tr.save(path)
-                rows.append(_summary_row(name, path, s, arm))
+                rows.append(_summary_row(name, path, s, s.arm))
     finally:
         if bar is not None:
             bar.close()

@@ -83,6 +83,16 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
         metavar="SETTINGS.toml",
         help="filter settings: one table per component of hjm.Settings (docs/settings.md)",
     )
+    p.add_argument(
+        "--skeleton",
+        choices=("body25", "coco", "mediapipe"),
+        help="the keypoint order of keypoints/ JSON files (default: from the keypoint count)",
+    )
+    p.add_argument(
+        "--no-keypoints",
+        action="store_true",
+        help="ignore keypoint files beside the views: track from the images alone",
+    )
 
 
 class _Help(argparse.HelpFormatter):
@@ -177,6 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the conditions of real recordings: --distance 3000:5000 --clothing plain "
         "--background photo --occluders 1 (each overridable)",
     )
+    p.add_argument(
+        "--keypoints",
+        choices=("csv", "openpose"),
+        help="also write detector-like keypoints beside each view (a simulated detector's "
+        "errors, docs/keypoints.md): keypoints.csv, or keypoints/ of OpenPose JSON",
+    )
     p.add_argument("--list", action="store_true", help="list the built-in motions and photos")
 
     p = command("batch", "track every sequence folder under ROOT")
@@ -234,7 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/anipose/calibration.toml; camera.json is always written",
     )
 
-    p = command("init", "write init.json from the joints' pixel positions in frame 0")
+    p = command(
+        "init", "write init.json from the joints' pixel positions (or keypoints) in frame 0"
+    )
     p.add_argument("seq", metavar="SEQ", help="the sequence folder (its cameras are read)")
     p.add_argument(
         "--pixels",
@@ -265,6 +283,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--wrist", choices=("near", "far"), default="near", help="the wrist's depth branch"
+    )
+    p.add_argument(
+        "--from-keypoints",
+        action="store_true",
+        help="the pixel positions from the keypoints of frame 0 instead of --pixels; with "
+        "two or more views and no --bones, bones from the triangulated keypoints",
+    )
+    p.add_argument(
+        "--skeleton",
+        choices=("body25", "coco", "mediapipe"),
+        help="the keypoint order of keypoints/ JSON files (default: from the keypoint count)",
     )
     p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
     p.add_argument("--out", metavar="INIT.json", help="where to write (default: SEQ/init.json)")
@@ -335,7 +364,9 @@ def cmd_track(args) -> int:
     _distinct({"--out": out, "--overlay": overlay, "--info": info})
     check_options(args.particles, args.method, args.root, args.seed)  # before reading frames
     settings = _settings(args)
-    seq = load_sequence(seq_dir, arm=args.arm)
+    seq = load_sequence(
+        seq_dir, arm=args.arm, skeleton=args.skeleton, keypoints=not args.no_keypoints
+    )
     options = resolve(
         args.particles, args.method, args.root, args.seed, settings, views=seq.num_views
     )
@@ -438,6 +469,7 @@ def cmd_synth(args) -> int:
         distance=args.distance,
         clothing=clothing,
         occluders=occluders,
+        keypoints=args.keypoints,
     )
     frames = next(iter(points.values())).shape[0]
     print(f"wrote {out}: {frames} frames, {args.views} view(s), {args.fps:g} fps")
@@ -463,6 +495,8 @@ def cmd_batch(args) -> int:
         resume=args.resume,
         progress=sys.stderr.isatty(),
         group=group,
+        skeleton=args.skeleton,
+        keypoints=not args.no_keypoints,
     )
 
 

@@ -20,9 +20,14 @@ def describe(seq, options: RunOptions) -> str:
     for i, (view, cam) in enumerate(zip(seq.views, seq.cameras, strict=True)):
         w, h = cam.size
         depth = float(to_camera_frame(cam, shoulder)[2])
+        kp = seq.keypoints[i] if seq.keypoints is not None else None
+        seen = "no keypoints"
+        if kp is not None:
+            share = (kp[:, :, 0, :, 2] > 0).any(axis=1).mean(axis=0)  # per joint, any person
+            seen = "keypoints " + "/".join(f"{100 * s:.0f}" for s in share) + " % detected"
         lines.append(
             f"#   view {i}: {view.name}, {w}x{h} px, fx {cam.K[0, 0]:.1f}, "
-            f"shoulder {depth:.0f} mm in front of the camera"
+            f"shoulder {depth:.0f} mm in front of the camera, {seen}"
         )
     need = memory_needed(
         options.particles, options.method, options.root, options.settings, seq.num_views

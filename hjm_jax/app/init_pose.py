@@ -1,4 +1,5 @@
-"""`hjm init`: the pose at frame 0 (init.json) from the joints' pixel positions.
+"""`hjm init`: the pose at frame 0 (init.json) from the joints' pixel positions, clicked or
+read off the keypoints of frame 0 (`--from-keypoints`).
 
 A joint clicked in two or more views is triangulated. A joint clicked in one view lies on
 that view's ray: the shoulder at `--shoulder-distance` from the camera centre, the elbow and
@@ -153,19 +154,87 @@ def recording_files(seq: Path) -> list[Path]:
     ]
 
 
-def run(args: Any) -> int:
-    from hjm_jax.data.sequence import load_cameras
+# A keypoint this confident or more counts as a click (frame 0) or a triangulation's input.
+MIN_CONFIDENCE = 0.3
 
-    if not args.pixels:
-        raise InputError("--pixels: a CLICKS.json of the joints' pixel positions is required")
+
+def keypoint_clicks(keypoints: list, names: list[str], arm: str, t: int = 0) -> dict:
+    """{joint: {view index: (u, v)}} of frame t's confident detections of this arm (each
+    view's most confident person)."""
+    joints = joint_names(arm)
+    clicks: dict[str, dict[int, np.ndarray]] = {j: {} for j in joints}
+    for i, kp in enumerate(keypoints):
+        if kp is None:
+            continue
+        for j, joint in enumerate(joints):
+            u, v, c = kp[t, 0, 0, j]
+            if c >= MIN_CONFIDENCE:
+                clicks[joint][i] = np.array([u, v], np.float64)
+    for joint in joints:
+        if not clicks[joint]:
+            raise InputError(
+                f"--from-keypoints: {joint} is not detected in frame 0 of any view "
+                f"({', '.join(names)}); click it instead (--pixels)"
+            )
+    return clicks
+
+
+def keypoint_bones(keypoints: list, cameras: list[Camera], most: int = 200):
+    """The median upper-arm and forearm lengths (mm) over the frames (at most `most`,
+    evenly spaced) where both ends of a bone are detected confidently in two views or more
+    and triangulated; None where fewer than 5 frames give a bone."""
+    frames = len(next(k for k in keypoints if k is not None))
+    lengths: list[list[float]] = [[], []]
+    for t in np.unique(np.linspace(0, frames - 1, min(most, frames)).astype(int)):
+        seen = {
+            j: [
+                i
+                for i, k in enumerate(keypoints)
+                if k is not None and k[t, 0, 0, j, 2] >= MIN_CONFIDENCE
+            ]
+            for j in range(3)
+        }
+        points = {
+            j: triangulate(
+                [cameras[i] for i in v], [keypoints[i][t, 0, 0, j, :2] for i in v], steps=2
+            )
+            for j, v in seen.items()
+            if len(v) >= 2
+        }
+        for b in (0, 1):
+            if b in points and b + 1 in points:
+                lengths[b].append(float(np.linalg.norm(points[b + 1] - points[b])))
+    if min(len(x) for x in lengths) < 5:
+        return None
+    return tuple(float(np.median(x)) for x in lengths)
+
+
+def run(args: Any) -> int:
+    from hjm_jax.data.sequence import load_cameras, sequence_keypoints
+
+    if bool(args.pixels) == bool(args.from_keypoints):
+        raise InputError(
+            "--pixels: give a CLICKS.json of the joints' pixel positions, or --from-keypoints"
+        )
     seq = Path(args.seq)
-    bones = parse_bones(args.bones, args.height)
     names, cameras = load_cameras(seq)
-    inputs = [Path(args.pixels), *recording_files(seq)]
+    keypoints = sequence_keypoints(seq, args.arm, args.skeleton) if args.from_keypoints else None
+    given = [Path(args.pixels)] if args.pixels else []
+    inputs = [*given, *recording_files(seq)]
     out = output_file(args.out or str(seq / "init.json"), "--out", inputs)
     if out.exists() and not args.force:
         raise InputError(f"--out {out}: exists; give --force to replace it")
-    clicks = read_clicks(args.pixels, names, cameras, args.arm)
+    if keypoints is None:
+        bones = parse_bones(args.bones, args.height)
+        clicks = read_clicks(args.pixels, names, cameras, args.arm)
+    else:
+        clicks = keypoint_clicks(keypoints, names, args.arm)
+        measured = None
+        if args.bones is None and sum(k is not None for k in keypoints) >= 2:
+            measured = keypoint_bones(keypoints, cameras)
+        bones = measured or parse_bones(args.bones, args.height)
+        if measured:
+            print(f"bones from the triangulated keypoints: {bones[0]:.0f}, {bones[1]:.0f} mm")
     other: dict = {}
     pose = solve_pose(
         clicks,
@@ -177,6 +246,12 @@ def run(args: Any) -> int:
         (args.elbow, args.wrist),
         other=other,
     )
+    if keypoints is not None:
+        # Detections are noisier than clicks: the pose keeps the bones' lengths (measured
+        # over the whole sequence, or given), each child along its triangulated direction.
+        for j in (1, 2):
+            d = pose[j] - pose[j - 1]
+            pose[j] = pose[j - 1] + bones[j - 1] * d / max(float(np.linalg.norm(d)), 1e-9)
     errors = reprojection(pose, clicks, cameras, args.arm)
     joints = joint_names(args.arm)
     write_json(out, {n: [round(float(v), 3) for v in pose[j]] for j, n in enumerate(joints)})

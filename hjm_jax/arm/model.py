@@ -17,19 +17,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import references as refs
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
-from hjm_jax.arm.proposals import image_mixture, motion_tril
+from hjm_jax.arm.projection import project
+from hjm_jax.arm.proposals import image_mixture, keypoint_mixture, motion_tril
 from hjm_jax.arm.refine import refine
 from hjm_jax.arm.scene import Scene, scoring
-from hjm_jax.arm.terms import Evidence, fold, reduce_views, template_kernel, view_scores
+from hjm_jax.arm.terms import (
+    Evidence,
+    fold,
+    pick_person,
+    reduce_views,
+    template_kernel,
+    view_scores,
+)
 from hjm_jax.arm.views import share_views, view_visibility
 from hjm_jax.filters.base import JointContext, Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
-from hjm_jax.settings import Settings
+from hjm_jax.settings import REGION_KINDS, Settings
+
+
+class Observation(NamedTuple):
+    """One frame as the arm model sees it: the views' packed pixels and, where the sequence
+    has keypoints, every view's detections (V, people, 2 arms, 3 joints, [u, v, conf])."""
+
+    frames: UInt32[Array, "views height width"]
+    keypoints: Float[Array, "views people 2 3 3"] | None = None
+
+
+def as_observation(obs) -> Observation:
+    """An `Observation`, from one or from a frame's packed views alone (no keypoints)."""
+    return obs if isinstance(obs, Observation) else Observation(obs)
 
 
 class ArmState(NamedTuple):
@@ -44,14 +65,15 @@ class ArmState(NamedTuple):
 class ArmModel:
     """The arm as a `ChainModel` over `chain`'s tracked joints, reading `scene`.
 
-    Built inside the jitted programs: `settings` and `chain` are static, `scene` is traced.
+    Built inside the jitted programs: `settings`, `chain` and whether the sequence has
+    `keypoints` are static, `scene` is traced. Observations are `Observation`s.
     """
 
-    def __init__(self, scene: Scene, settings: Settings, chain: Chain):
+    def __init__(self, scene: Scene, settings: Settings, chain: Chain, keypoints: bool = False):
         self.scene, self.settings, self.chain = scene, settings, chain
         self.parents = chain.parents
         self.lost_similarity = scene.lost_similarity
-        self.scoring = scoring(settings, chain)
+        self.scoring = scoring(settings, chain, keypoints)
         self.table = self.scoring.table
         variances = jnp.asarray(settings.dynamics.step_variance, jnp.float32)
         self.step_tril = jnp.diag(jnp.sqrt(variances))
@@ -70,7 +92,14 @@ class ArmModel:
         one (the HJM filter's loop), a `lax.switch` whose branches each compile once."""
         if isinstance(j, int):
             return method(j, *operands)
-        branches = [partial(method, jj) for jj in range(len(self.parents))]
+
+        def branch(jj, *args):
+            # float32 out of every branch, whatever a term computes in between: the branches
+            # must agree, also where a user has turned on JAX's 64-bit mode.
+            out = method(jj, *args)
+            return jax.tree.map(lambda a: a.astype(jnp.float32), out)
+
+        branches = [partial(branch, jj) for jj in range(len(self.parents))]
         return lax.switch(j, branches, *operands)
 
     # The carried state.
@@ -100,7 +129,7 @@ class ArmModel:
             s.regions,
             s.histogram,
             self.table,
-            obs,
+            as_observation(obs).frames,
             scene.cameras,
             self._arm_pose(estimates),
             scene.geometry,
@@ -118,7 +147,7 @@ class ArmModel:
         scene = self.scene
         pose = self._arm_pose(estimates)
         now = refs.reference_templates(
-            regions, self.table, obs, scene.cameras, pose, scene.geometry
+            regions, self.table, as_observation(obs).frames, scene.cameras, pose, scene.geometry
         )
         # The template's side in mm at the shoulder's frame-0 depth, in the first view.
         side = (
@@ -221,6 +250,8 @@ class ArmModel:
             far = self._onto_sphere(ctx, means + p.wide_std * z)
             pick = jax.random.uniform(jax.random.fold_in(key, 2), (x.shape[0],), x.dtype)
             x = jnp.where(((pick < wide) & (arm_joint != 0))[:, None], far, x)
+        if self._keypoint_draws(ctx):
+            return self._from_keypoints(key, ctx, x, means, spread, wide)
         image = self._image_term()
         num = int(round(p.image_fraction * x.shape[0]))
         if image is None or num == 0 or max(image[1].joints) not in self.chain.tracked:
@@ -237,7 +268,7 @@ class ArmModel:
                 p,
                 self.settings.histogram.bins,
                 camera,
-                ctx.obs[0],
+                as_observation(ctx.obs).frames[0],
                 reference,
                 self._sphere(target, ctx.current),
                 x,
@@ -249,6 +280,53 @@ class ArmModel:
         if isinstance(arm_joint, int):
             return drawn(x) if arm_joint == target else (x, zeros)
         return lax.cond(arm_joint == target, drawn, lambda x: (x, zeros), x)
+
+    def _keypoint_draws(self, ctx: JointContext) -> bool:
+        """Whether a share of this frame's particles is drawn from keypoints (statically:
+        the sequence has them, the table scores them, `keypoint_fraction` > 0)."""
+        return (
+            getattr(ctx.obs, "keypoints", None) is not None
+            and self.settings.proposal.keypoint_fraction > 0
+            and any(REGION_KINDS[t.region].compare == "keypoint" for t in self.table.terms)
+        )
+
+    def _from_keypoints(self, key, ctx: JointContext, x, means, spread, wide):
+        """`proposals.keypoint_mixture` in the view most confident of the joint's detection
+        (an arm joint's: a tracked shoulder keeps its draws). Of this arm's detection and
+        the other arm's, the one nearer the prediction is drawn from: through a left/right
+        swap the draws stay on this arm."""
+        scene, arm_joint = self.scene, self._arm_joint(ctx.j)
+        previous = self._arm_pose(ctx.model_state.velocity.previous)
+        detections = pick_person(scene.cameras, previous, ctx.obs.keypoints)  # (V, 2, 3, 3)
+        own = detections[:, 0, arm_joint]  # (V, 3)
+        v = jnp.argmax(own[:, 2])
+        camera = jax.tree.map(lambda a: a[v], scene.cameras)
+        predicted, _ = project(camera, jnp.mean(means, axis=0))
+        other = detections[v, 1, arm_joint]
+        nearer = jnp.sum((other[:2] - predicted) ** 2) < jnp.sum((own[v, :2] - predicted) ** 2)
+        swapped = (other[2] > 0) & nearer
+        own = own.at[v, :2].set(jnp.where(swapped, other[:2], own[v, :2]))
+        lk = self.settings.likelihood
+        std = lk.keypoint_std * camera.K[0, 0] / scene.geometry.depths0[v, arm_joint]
+        centre = jnp.broadcast_to(scene.shoulder, (3,))  # below a fixed shoulder
+        if ctx.parent_now is not None:
+            centre = jnp.where(ctx.root, centre, ctx.parent_now[0])
+        radius = scene.bones[jnp.maximum(arm_joint - 1, 0)]
+        tril = spread * self.noise_tril(ctx.j, ctx.model_state)
+        # A tracked shoulder has no sphere to meet: its detection is not drawn from.
+        detection = jnp.where(arm_joint == 0, own[v] * jnp.asarray([1.0, 1.0, 0.0]), own[v])
+        return keypoint_mixture(
+            key,
+            self.settings.proposal,
+            camera,
+            detection,
+            jnp.maximum(std, 1.0),
+            (centre, radius),
+            x,
+            means,
+            tril,
+            wide,
+        )
 
     def _image_term(self):
         """(index, term) in the table of `Proposal.image_term`, None when it is not there."""
@@ -279,8 +357,15 @@ class ArmModel:
         return jnp.stack(rows)
 
     def _evidence(self, obs, state: ArmState) -> Evidence:
-        scene = self.scene
-        return Evidence(obs, scene.cameras, state.references, state.templates, scene.geometry)
+        scene, obs = self.scene, as_observation(obs)
+        keypoints = None
+        if obs.keypoints is not None:
+            # The person nearest the previous frame's estimate, in each view.
+            previous = self._arm_pose(state.velocity.previous)
+            keypoints = pick_person(scene.cameras, previous, obs.keypoints)
+        return Evidence(
+            obs.frames, scene.cameras, state.references, state.templates, scene.geometry, keypoints
+        )
 
     def _terms(self, which) -> tuple:
         return tuple(self.table.terms[i] for i in which)
@@ -351,7 +436,15 @@ class ArmModel:
         scores = jax.vmap(per_view)(x)
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, state, reach)
         weights = self.view_weights(which, centre)
-        return self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
+        scored = self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
+        keypoints = self._evidence(ctx.obs, state).keypoints
+        if keypoints is None or not any(t.kind == "density" for t in self._terms(which)):
+            return scored
+        # A joint its keypoints see is not lost, whatever the images say: its likelihood is
+        # trusted (`filters.base.trusted_weights`) and the proposal keeps its spread.
+        seen = jnp.any(keypoints[:, 0, arm_joint, 2] > 0)
+        floor = jnp.where(seen, self.lost_similarity, -jnp.inf)
+        return scored._replace(similarity=jnp.maximum(scored.similarity, floor))
 
     def soft_log_likelihood(self, ctx: JointContext, weights):
         """Joint j's factor as a differentiable function of its position: soft histograms,

@@ -2,8 +2,9 @@
 
 Eq. (8)'s noise, shaped by the recent motion (`motion_tril`); with several views a share of
 wide draws (the dynamics are that mixture, drawn from itself: no weight correction); and a
-share drawn from the image (ICONDENSATION, `hjm_jax.arm.seeding`), corrected by each
-particle's log(prior / proposal) under the whole mixture (`image_mixture`).
+share drawn from the image (ICONDENSATION, `hjm_jax.arm.seeding`), or where the sequence
+has keypoints from the joint's detection (`keypoint_mixture`), corrected by each particle's
+log(prior / proposal) under the whole mixture.
 """
 
 from __future__ import annotations
@@ -69,13 +70,52 @@ def image_mixture(
     drawn = seeding.draw(jax.random.fold_in(key, 1), camera, win, centre, radius, num)
     usable = jnp.any(jnp.isfinite(win.log_prob))
     mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
+    log_g = seeding.log_density(camera, win, centre, mixed)
+    share = proposal.image_fraction
+    log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
+    zeros = jnp.zeros(x.shape[0], x.dtype)
+    return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)
+
+
+def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g):
+    """log(prior / proposal) of points drawn from the mixture of the dynamics (with its
+    share `wide` of wide draws) and, for a share `share`, a density `log_g`."""
+    centre, radius = sphere
     log_p = seeding.log_dynamics_density(mixed, means, centre, radius, tril)
     if wide > 0:
-        wide_tril = proposal.wide_std * jnp.eye(3, dtype=x.dtype)
+        wide_tril = proposal.wide_std * jnp.eye(3, dtype=mixed.dtype)
         log_w = seeding.log_dynamics_density(mixed, means, centre, radius, wide_tril)
         log_p = jnp.logaddexp(jnp.log1p(-wide) + log_p, jnp.log(wide) + log_w)
-    log_g = seeding.log_density(camera, win, centre, mixed)
-    r = proposal.image_fraction
-    log_q = jnp.logaddexp(jnp.log1p(-r) + log_p, jnp.log(r) + log_g)
+    log_q = jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
+    return log_p - log_q
+
+
+def keypoint_mixture(
+    key: PRNGKeyArray,
+    proposal: Proposal,
+    camera: Camera,
+    detection: Float[Array, " 3"],
+    std_px: Float[Array, ""],
+    sphere: tuple[Float[Array, " 3"], Float[Array, ""]],
+    x: Float[Array, "particles 3"],
+    means: Float[Array, "particles 3"],
+    tril: Float[Array, "3 3"],
+    wide: float,
+) -> tuple[Float[Array, "particles 3"], Float[Array, " particles"]]:
+    """The last `keypoint_fraction` of the particles `x` replaced by draws where the
+    keypoint `detection` [u, v, conf] of one view says the joint is, on its bone sphere
+    (`seeding.keypoint_draw`), and every particle's log(prior / proposal) under the mixture.
+    Where the joint is not detected, `x` unchanged and zeros."""
+    centre, radius = sphere
+    num = int(round(proposal.keypoint_fraction * x.shape[0]))
+    uv = detection[:2]
+    drawn = seeding.keypoint_draw(
+        jax.random.fold_in(key, 3), camera, uv, std_px, centre, radius, num
+    )
+    mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
+    log_g = seeding.keypoint_log_density(camera, uv, std_px, centre, mixed)
+    share = proposal.keypoint_fraction
+    log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
+    usable = detection[2] > 0
     zeros = jnp.zeros(x.shape[0], x.dtype)
-    return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)
+    return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)

@@ -54,9 +54,10 @@ class Scene(NamedTuple):
     lost_similarity: Float[Array, ""]
 
 
-def scoring(settings: Settings, chain: Chain) -> Scoring:
-    """How the chain's terms are scored: the settings they read and the active table."""
-    table = term_table(settings.likelihood.terms, chain)
+def scoring(settings: Settings, chain: Chain, keypoints: bool = False) -> Scoring:
+    """How the chain's terms are scored: the settings they read and the active table (with
+    the keypoint terms when the sequence has `keypoints`)."""
+    table = term_table(settings.likelihood.terms, chain, keypoints)
     return Scoring(settings.regions, settings.histogram, settings.likelihood, table)
 
 
@@ -68,11 +69,13 @@ def make_scene(
     pose: Float[Array, "3 3"],
     view_weights: Float[Array, " views"],
     traced: dict[str, Array],
+    keypoints: bool = False,
 ) -> Scene:
     """The scene of a sequence: references from frame 0 and its given pose, bone lengths,
-    the proposal shape, and the traced settings."""
+    the proposal shape, and the traced settings (the term table's, with its keypoint terms
+    when the sequence has `keypoints`)."""
     regions, histogram = settings.regions, settings.histogram
-    score_with = scoring(settings, chain)
+    score_with = scoring(settings, chain, keypoints)
     table = score_with.table
     bones = jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1)
     if regions.measure_width:

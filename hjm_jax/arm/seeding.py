@@ -133,15 +133,8 @@ def draw(
     uv = win.origin + (jnp.stack([col, row], -1).astype(jnp.float32) + jitter) * win.step
     far = jax.random.bernoulli(k_branch, 0.5, (num,))
 
-    def lift(p, is_far):
-        o, d = pixel_ray(camera, p)
-        near_t, far_t, _ = ray_sphere(o, d, centre, radius)
-        point = o + jnp.where(is_far, far_t, near_t) * d
-        # On a cell's edge the ray may just miss: back onto the sphere.
-        off = point - centre
-        return centre + off * (radius / jnp.maximum(jnp.linalg.norm(off), 1e-6))
-
-    return jax.vmap(lift)(uv, far)
+    # On a cell's edge the ray may just miss: back onto the sphere.
+    return jax.vmap(lift_to_sphere, (None, 0, 0, None, None))(camera, uv, far, centre, radius)
 
 
 def log_density(
@@ -164,20 +157,7 @@ def log_density(
     inside = jnp.all((cell >= 0) & (cell < grid), axis=-1)
     cell = jnp.clip(cell, 0, grid - 1)
     log_cell = win.log_prob[cell[:, 1], cell[:, 0]]
-    eye = -camera.R.T @ camera.t
-    ray = points - eye
-    dist = jnp.linalg.norm(ray, axis=-1)
-    ray = ray / dist[:, None]
-    normal = points - centre
-    normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
-    cos_theta = jnp.maximum(jnp.abs(jnp.sum(ray * normal, -1)), 1e-3)
-    cos_alpha = jnp.maximum(ray @ camera.R[2], 1e-3)
-    log_area = (
-        2.0 * jnp.log(camera.K[0, 0])
-        + jnp.log(cos_theta)
-        - 2.0 * jnp.log(dist)
-        - 3.0 * jnp.log(cos_alpha)
-    )
+    log_area = _log_area(camera, centre, points)
     out = log_cell - 2.0 * jnp.log(win.step) + log_area - jnp.log(2.0)
     return jnp.where(inside & jnp.isfinite(log_cell), out, -jnp.inf)
 
@@ -227,3 +207,65 @@ def tangent_basis(normal: Float[Array, " 3"]) -> Float[Array, "3 2"]:
     first = jnp.cross(normal, helper)
     first = first / jnp.linalg.norm(first)
     return jnp.stack([first, jnp.cross(normal, first)], axis=-1)
+
+
+def _log_area(camera: Camera, centre, points):
+    """Log of the image area (px^2) per mm^2 of the sphere's surface at `points`:
+    f^2 |cos theta| / (d^2 cos^3 alpha) (`log_density`)."""
+    eye = -camera.R.T @ camera.t
+    ray = points - eye
+    dist = jnp.linalg.norm(ray, axis=-1)
+    ray = ray / dist[:, None]
+    normal = points - centre
+    normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+    cos_theta = jnp.maximum(jnp.abs(jnp.sum(ray * normal, -1)), 1e-3)
+    cos_alpha = jnp.maximum(ray @ camera.R[2], 1e-3)
+    return (
+        2.0 * jnp.log(camera.K[0, 0])
+        + jnp.log(cos_theta)
+        - 2.0 * jnp.log(dist)
+        - 3.0 * jnp.log(cos_alpha)
+    )
+
+
+def lift_to_sphere(camera: Camera, uv, is_far, centre, radius):
+    """The near or far meeting of pixel `uv`'s ray with the sphere (where the ray misses
+    it, the point of closest approach moved onto the sphere)."""
+    o, d = pixel_ray(camera, uv)
+    near_t, far_t, _ = ray_sphere(o, d, centre, radius)
+    point = o + jnp.where(is_far, far_t, near_t) * d
+    off = point - centre
+    return centre + off * (radius / jnp.maximum(jnp.linalg.norm(off), 1e-6))
+
+
+def keypoint_draw(
+    key: PRNGKeyArray,
+    camera: Camera,
+    detection: Float[Array, " 2"],
+    std_px: Float[Array, ""],
+    centre: Float[Array, " 3"],
+    radius: Float[Array, ""],
+    num: int,
+) -> Float[Array, "num 3"]:
+    """`num` points on the sphere where a keypoint says the joint is: a pixel from a
+    Gaussian of `std_px` around the detection, its ray's near or far meeting (evenly)."""
+    k_pixel, k_branch = jax.random.split(key)
+    uv = detection + std_px * jax.random.normal(k_pixel, (num, 2), jnp.float32)
+    far = jax.random.bernoulli(k_branch, 0.5, (num,))
+    return jax.vmap(lift_to_sphere, (None, 0, 0, None, None))(camera, uv, far, centre, radius)
+
+
+def keypoint_log_density(
+    camera: Camera,
+    detection: Float[Array, " 2"],
+    std_px: Float[Array, ""],
+    centre: Float[Array, " 3"],
+    points: Float[Array, "points 3"],
+) -> Float[Array, " points"]:
+    """Log density (per mm^2 of the sphere) of `keypoint_draw` at points on the sphere: the
+    pixel's Gaussian times the image area per sphere area, halved for the branch (the
+    far-side rays that miss the sphere are left out: a small share at a keypoint's std)."""
+    uv, _ = jax.vmap(project, (None, 0))(camera, points)
+    d2 = jnp.sum((uv - detection) ** 2, -1)
+    log_pixel = -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
+    return log_pixel + _log_area(camera, centre, points) - jnp.log(2.0)

@@ -2,7 +2,8 @@
 
 Each term is scored by its region kind's comparison (`REGION_KINDS[...].compare`): a
 histogram against a reference histogram (Bhattacharyya), a spatial template against frame
-0's colours, the colour contrast across a limb's sides, or a prior on the pose. Every
+0's colours, the colour contrast across a limb's sides, a prior on the pose, or a joint's
+2D detections (a robust log density, `keypoint_density`). Every
 histogram region of a hypothesis, across terms and views, is sampled and histogrammed in one
 batched call. The HJM filter's per-joint factor and the naive filter's whole-arm likelihood
 fold the same per-term scores; normaliser and similarity are derived from the table.
@@ -45,11 +46,18 @@ class Table(NamedTuple):
         return tuple(i for i, t in enumerate(self.terms) if arm_joint in t.factors)
 
 
-def term_table(terms: tuple[Term, ...], chain: Chain) -> Table:
+def term_table(terms: tuple[Term, ...], chain: Chain, keypoints: bool = False) -> Table:
     """The terms that enter some tracked joint's factor (a term of a fixed shoulder only
-    scores a constant and is left out), with their references."""
+    scores a constant and is left out), with their references; keypoint terms only when
+    the sequence has `keypoints`."""
     by_name = {t.name: t for t in terms}
-    terms = tuple(t for t in terms if set(t.factors) & set(chain.tracked) and t.weight > 0)
+    terms = tuple(
+        t
+        for t in terms
+        if set(t.factors) & set(chain.tracked)
+        and t.weight > 0
+        and (keypoints or REGION_KINDS[t.region].compare != "keypoint")
+    )
     references: list[Term] = []
     reference_of = []
     for t in terms:
@@ -165,6 +173,63 @@ def flexion_prior(likelihood: Likelihood, pose: Float[Array, "3 3"]) -> Float[Ar
 PRIORS = {"flexion": flexion_prior}
 
 
+def keypoint_density(
+    likelihood: Likelihood,
+    uv: Float[Array, "views 2"],
+    detections: Float[Array, "views 2 3"],
+    std_px: Float[Array, " views"],
+) -> Float[Array, " views"]:
+    """Per view, the log density of a joint's detections at its projection `uv`, robust to
+    what detectors do, 0 at a perfect hit:
+
+        c * [log((1 - swap) g(own) + swap g(other) + outlier) - log(1 - swap + outlier)],
+
+    g(d) = exp(-|uv - d|^2 / 2 std^2) for a detection (0 for a missed one), `own` the
+    detection of this arm, `other` that of the other arm (a detector's left/right swap, of
+    prior `swap`), `outlier` a floor for detections that explain nothing, and c the own
+    detection's confidence: where this arm's joint is missed the view says nothing."""
+
+    def g(d):
+        d2 = jnp.sum((uv - d[:, :2]) ** 2, -1)
+        return jnp.where(d[:, 2] > 0, jnp.exp(-0.5 * d2 / (std_px * std_px)), 0.0)
+
+    swap, floor = likelihood.keypoint_swap, likelihood.keypoint_outlier
+    own, other = detections[:, 0], detections[:, 1]
+    dens = (1.0 - swap) * g(own) + swap * g(other)
+    return own[:, 2] * (jnp.log(dens + floor) - jnp.log(1.0 - swap + floor))
+
+
+def keypoint_scores(likelihood, cameras, terms, pose, keypoints, geometry):
+    """(T, V) keypoint densities of the terms' joints (`keypoint_density`); 0 in a view
+    where the joint is behind the camera. `keypoints` (V, 2, 3, 3): the person picked in
+    each view (`pick_person`), this arm and the other."""
+    uv, visible = project_pose(cameras, pose)
+    out = []
+    for t in terms:
+        (j,) = t.joints
+        std = likelihood.keypoint_std * cameras.K[:, 0, 0] / geometry.depths0[:, j]
+        dens = keypoint_density(likelihood, uv[:, j], keypoints[:, :, j], jnp.maximum(std, 1.0))
+        out.append(jnp.where(visible[:, j], dens, 0.0))
+    return jnp.stack(out)
+
+
+def pick_person(
+    cameras: Camera,
+    pose: Float[Array, "3 3"],
+    keypoints: Float[Array, "views people 2 3 3"],
+) -> Float[Array, "views 2 3 3"]:
+    """In each view, the person whose arm (this one or, swapped, the other) lies nearest
+    `pose` (the previous frame's estimate): mean pixel distance over the detected joints."""
+    uv, _ = project_pose(cameras, pose)  # (V, 3, 2)
+    seen = keypoints[..., 2] > 0  # (V, P, 2, 3)
+    dist = jnp.linalg.norm(keypoints[..., :2] - uv[:, None, None], axis=-1)
+    count = jnp.sum(seen, -1, dtype=jnp.float32)
+    mean = jnp.sum(jnp.where(seen, dist, 0.0), -1) / jnp.maximum(count, 1)
+    mean = jnp.where(count > 0, mean, jnp.inf)  # (V, P, 2)
+    best = jnp.argmin(jnp.min(mean, -1), axis=-1)  # (V,)
+    return jnp.take_along_axis(keypoints, best[:, None, None, None, None], axis=1)[:, 0]
+
+
 class Scoring(NamedTuple):
     """How terms are scored (static): the settings they read and the table."""
 
@@ -184,6 +249,7 @@ class Evidence(NamedTuple):
     references: Float[Array, "views references cells"]
     templates: Float[Array, "views references samples 4"]
     geometry: Geometry | None
+    keypoints: Float[Array, "views 2 3 3"] | None = None  # `pick_person`'s, for keypoint terms
 
 
 def term_scores(
@@ -245,6 +311,12 @@ def view_scores(
     for i in by_compare["prior"]:
         prior = PRIORS[table.terms[i].region](scoring.likelihood, pose)
         out[i] = jnp.broadcast_to(prior, (num_views,))
+    if detected := by_compare["keypoint"]:
+        chosen = tuple(table.terms[i] for i in detected)
+        dens = keypoint_scores(
+            scoring.likelihood, ev.cameras, chosen, pose, ev.keypoints, ev.geometry
+        )
+        out.update(zip(detected, dens, strict=True))
     return jnp.stack([out[i] for i in which])
 
 
@@ -269,19 +341,24 @@ def fold(
 ) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
     """(log-likelihood, similarity) of per-term scores (`reduce_views`).
 
-    log p(z | x) = -scale * (sum_sim w (V_w - s) + sum_pen w s), V_w the term's views' total
-    weight; the similarity is the weighted mean over the similarity terms (0 without any).
-    `view_weights` is one weight per view, or per term and view.
+    log p(z | x) = -scale * (sum_sim w (V_w - s) + sum_pen w s) + sum_dens w s, V_w the term's
+    views' total weight; the similarity is the weighted mean over the similarity terms (0
+    without any). `view_weights` is one weight per view, or per term and view.
     """
     totals = jnp.sum(jnp.broadcast_to(view_weights, (len(terms), view_weights.shape[-1])), -1)
     # Summed term by term, in table order: a few terms, and a fixed order of rounding.
     total = cost = jnp.zeros(scores.shape[:-1], scores.dtype)
     norm = jnp.zeros((), scores.dtype)
+    density = None
     for i, t in enumerate(terms):
         if t.kind == "similarity":
             total = total + t.weight * scores[..., i]
             norm = norm + t.weight * totals[i]
+        elif t.kind == "density":
+            part = t.weight * scores[..., i]
+            density = part if density is None else density + part
         else:
             cost = cost + t.weight * scores[..., i]
     cost = (norm - total) + cost
-    return -scale * cost, total / jnp.where(norm > 0, norm, 1.0)
+    ll = -scale * cost
+    return (ll if density is None else ll + density), total / jnp.where(norm > 0, norm, 1.0)

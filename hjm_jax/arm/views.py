@@ -33,7 +33,7 @@ def view_visibility(
     region's joints is behind the camera; else the share of the region inside the image,
     times, for a region along a limb, the limb's projected length over its length seen
     side-on at its depth (an end-on limb is a blob that any hypothesis matches). A prior
-    is seen everywhere (1)."""
+    and a keypoint are seen everywhere (1)."""
     uv, visible = project_pose(cameras, pose)
     z = depths(cameras, pose)
     sizes = view_sizes(cameras)
@@ -41,7 +41,7 @@ def view_visibility(
     rows = []
     for i, t in enumerate(terms):
         kind = REGION_KINDS[t.region]
-        if kind.compare == "prior":
+        if kind.compare in ("prior", "keypoint"):  # no region: every view weighs in
             rows.append(jnp.ones(uv.shape[0], jnp.float32))
             continue
         joints = np.asarray(t.joints)

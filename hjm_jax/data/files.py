@@ -94,12 +94,8 @@ def csv_header(arm: str = "right") -> list[str]:
     return ["frame"] + [f"{n}_{a}" for n in joint_names(arm) for a in AXES]
 
 
-def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
-    """(T, 3, 3) joints from a track or truth CSV; rows must be frames 0, 1, 2, ..."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    want = csv_header(arm)
+def read_csv_rows(path: Path) -> tuple[list[str], list[list[str]]]:
+    """A CSV file's header (stripped) and all its rows (the header row first)."""
     try:
         with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.reader(f))
@@ -107,7 +103,16 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
         raise InputError(f"{path}: cannot read ({e.__class__.__name__})") from None
     if not rows:
         raise InputError(f"{path}: empty file")
-    header = [h.strip() for h in rows[0]]
+    return [h.strip() for h in rows[0]], rows
+
+
+def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
+    """(T, 3, 3) joints from a track or truth CSV; rows must be frames 0, 1, 2, ..."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    want = csv_header(arm)
+    header, rows = read_csv_rows(path)
     missing = [h for h in want if h not in header]
     if missing:
         raise InputError(f"{path}: header lacks column {missing[0]!r}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +17,7 @@ import numpy as np
 from hjm_jax.data.calibration import Camera, as_camera
 from hjm_jax.data.camera_files import sequence_cameras
 from hjm_jax.data.files import load_init, natural_key, pose_from_init, read_joint_csv
+from hjm_jax.data.keypoints import MAX_PEOPLE, from_array, view_keypoints
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
 
@@ -197,6 +198,8 @@ class Sequence:
     # Each view's weight in the likelihood (None: all 1); per sequence, so sequences with
     # different weights share one compiled program.
     view_weights: np.ndarray | None = None
+    # Per view None or (T, MAX_PEOPLE, 2, 3, 3) float32 detections (`data.keypoints`).
+    keypoints: list[np.ndarray | None] | None = None
 
     def __post_init__(self):
         if self.arm not in ("right", "left"):
@@ -233,6 +236,36 @@ class Sequence:
         if weights.shape != (len(self.views),) or not np.all(np.isfinite(weights) & (weights >= 0)):
             raise InputError(f"{self.name}: view_weights must be one number >= 0 per view")
         self.view_weights = weights
+        if self.keypoints is not None:
+            if len(self.keypoints) != len(self.views):
+                raise InputError(
+                    f"{self.name}: keypoints for {len(self.keypoints)} views, not {len(self.views)}"
+                )
+            shape = (counts[0], MAX_PEOPLE, 2, 3, 3)
+            for view, kp in zip(self.views, self.keypoints, strict=True):
+                if kp is not None and kp.shape != shape:
+                    raise InputError(f"{view.name}: keypoints must be {shape}, got {kp.shape}")
+            if all(kp is None for kp in self.keypoints):
+                self.keypoints = None
+
+    @property
+    def has_keypoints(self) -> bool:
+        """Whether some view has keypoints (then they are evidence beside the images)."""
+        return self.keypoints is not None
+
+    def without_keypoints(self) -> Sequence:
+        """The same sequence, its keypoints ignored (`--no-keypoints`)."""
+        return replace(self, keypoints=None)
+
+    def keypoint_chunk(self, start: int, size: int) -> np.ndarray:
+        """(size, V, MAX_PEOPLE, 2, 3, 3) keypoints of frames start.. (zeros past the end
+        and in views without keypoints: nothing detected)."""
+        out = np.zeros((size, self.num_views, MAX_PEOPLE, 2, 3, 3), np.float32)
+        for v, kp in enumerate(self.keypoints or ()):
+            if kp is not None:
+                part = kp[start : start + size]
+                out[: len(part), v] = part
+        return out
 
     @classmethod
     def from_arrays(
@@ -243,10 +276,12 @@ class Sequence:
         truth: Any = None,
         arm: str = "right",
         name: str = "sequence",
+        keypoints: Any = None,
     ) -> Sequence:
         """A sequence in memory: frames (T, H, W, 3) uint8 RGB or a list of such per view;
         cameras a Camera (or camera.json dict) or a list per view; init (3, 3) mm or
-        init.json's dict; truth (T, 3, 3) mm or None."""
+        init.json's dict; truth (T, 3, 3) mm or None; keypoints None, or per view None or
+        (T, 3, 3) [u, v, conf] in joint order (pixels of that view; conf 0: not detected)."""
         if isinstance(frames, (list, tuple)):
             views = [ArrayFrames(f, f"{name} view {i}") for i, f in enumerate(frames)]
         else:
@@ -260,7 +295,19 @@ class Sequence:
             truth = np.asarray(truth, np.float64)
             if not np.all(np.isfinite(truth)):
                 raise InputError(f"{name}: truth holds a non-finite value")
-        return cls(views, cams, pose, truth, arm, name)
+        kps = None
+        if keypoints is not None:
+            if not isinstance(keypoints, (list, tuple)):
+                keypoints = [keypoints]
+            if len(keypoints) != len(views):
+                raise InputError(f"{name}: keypoints for {len(keypoints)} views, not {len(views)}")
+            kps = [
+                None
+                if kp is None
+                else from_array(kp, views[0].num_frames, cams[i].size, f"{name} keypoints {i}")
+                for i, kp in enumerate(keypoints)
+            ]
+        return cls(views, cams, pose, truth, arm, name, keypoints=kps)
 
     @property
     def num_frames(self) -> int:
@@ -397,8 +444,32 @@ def load_cameras(path: str | os.PathLike) -> tuple[list[str], list[Camera]]:
     return names, sequence_cameras(folder, view_dirs, sizes)
 
 
-def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
-    """Load a SPEC sequence folder (single view at its top, or `cam0/`, `cam1/`, ...)."""
+def sequence_keypoints(
+    path: str | os.PathLike, arm: str = "right", skeleton: str | None = None
+) -> list[np.ndarray | None]:
+    """Each view's keypoints of a sequence folder that need not hold init.json yet (`hjm
+    init --from-keypoints`); InputError when no view has any."""
+    folder = Path(path)
+    view_dirs = view_folders(folder)
+    out = []
+    for d in view_dirs:
+        view = _frame_source(d)
+        size = (view.shape[1], view.shape[0])
+        out.append(view_keypoints(d, arm, view.num_frames, size, skeleton))
+    if all(k is None for k in out):
+        raise InputError(f"{folder}: no keypoints.csv or keypoints/ beside any view")
+    return out
+
+
+def load_sequence(
+    path: str | os.PathLike,
+    arm: str = "right",
+    skeleton: str | None = None,
+    keypoints: bool = True,
+) -> Sequence:
+    """Load a SPEC sequence folder (single view at its top, or `cam0/`, `cam1/`, ...), with
+    each view's keypoints where it has them, unless `keypoints` is False (`skeleton`: the
+    order of OpenPose-style JSON keypoints, else implied by their count)."""
     folder = Path(path)
     if arm not in ("right", "left"):
         raise InputError(f"arm: must be 'right' or 'left', got {arm!r}")
@@ -412,4 +483,10 @@ def load_sequence(path: str | os.PathLike, arm: str = "right") -> Sequence:
     sizes = [(v.shape[1], v.shape[0]) for v in views]
     cameras = sequence_cameras(folder, view_dirs, sizes)
     truth = read_joint_csv(folder / "truth.csv", arm) if (folder / "truth.csv").exists() else None
-    return Sequence(views, cameras, init, truth, arm, folder.name, folder)
+    detections = None
+    if keypoints:
+        detections = [
+            view_keypoints(d, arm, v.num_frames, size, skeleton)
+            for d, v, size in zip(view_dirs, views, sizes, strict=True)
+        ]
+    return Sequence(views, cameras, init, truth, arm, folder.name, folder, keypoints=detections)

@@ -15,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, camera_from_dict
+from hjm_jax.data.calibration import Camera, camera_from_dict, project_points
 from hjm_jax.data.files import check_output_folder, umask_mode, write_joint_csv
+from hjm_jax.data.keypoints import other_arm, write_keypoints_csv, write_openpose_folder
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
+from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import (
     Look,
     Occluder,
@@ -170,6 +172,33 @@ def place_occluders(
     return tuple(out)
 
 
+KEYPOINT_FORMATS = ("csv", "openpose")
+
+
+def write_keypoints(
+    folder: Path,
+    camera: Camera,
+    body: dict[str, np.ndarray],
+    arm: str,
+    layout: str,
+    rng: np.random.Generator,
+    model: detector.DetectorModel | None = None,
+) -> None:
+    """Simulated detections (`scenes.detector`) of both arms in one view, written as
+    `keypoints.csv` ("csv": the subject alone) or `keypoints/` ("openpose": everyone)."""
+    if layout not in KEYPOINT_FORMATS:
+        raise InputError(f"--keypoints: must be one of {', '.join(KEYPOINT_FORMATS)}")
+    arms = [np.stack([body[n] for n in joint_names(a)], 1) for a in (arm, other_arm(arm))]
+    uv, visible = project_points(camera, np.stack(arms, 1))  # (T, 2, 3, 2)
+    uv = np.where(visible[..., None], uv, -1e4)  # behind the camera: outside, missed
+    people, subject = detector.simulate(uv, camera.size, rng, model)
+    if layout == "csv":
+        own = np.stack([p[s] for p, s in zip(people, subject, strict=True)])
+        write_keypoints_csv(folder / "keypoints.csv", own, arm)
+    else:
+        write_openpose_folder(folder / "keypoints", people, arm)
+
+
 def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
     h, w = frames.shape[1:3]
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
@@ -215,13 +244,18 @@ def synthesise(
     distance: tuple[float, float] | None = None,
     clothing: str = "striped",
     occluders: int = 0,
+    keypoints: str | None = None,
+    detector_model: detector.DetectorModel | None = None,
 ) -> Path:
     """Render `points` ({name: (T, 3)} world mm, +z up) into the sequence folder `out`.
 
     `background`: None (procedural), a photograph (RGB array), or "photo" (a random built-in
     photograph per view). `distance`, `clothing` and `occluders` render the conditions of
     real recordings: a small subject 3-5 m away, plain clothing, things in front of the arm
-    (see `place_cameras`, `Look.random`, `place_occluders`).
+    (see `place_cameras`, `Look.random`, `place_occluders`). `keypoints` ("csv" or
+    "openpose") writes detector-like keypoints beside each view (`scenes.detector`; csv:
+    `keypoints.csv` with both arms, openpose: `keypoints/` of BODY_25 JSON, with the
+    second person the detector sometimes sees).
     """
     out = Path(out)
     prepare_output_folder(out)
@@ -252,6 +286,8 @@ def synthesise(
             )
             write_video(d / "video.mp4", frames, fps)
             (d / "camera.json").write_text(json.dumps(cam.to_dict(), indent=1) + "\n")
+            if keypoints is not None:
+                write_keypoints(d, cam, body, arm, keypoints, rng, detector_model)
         init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names(arm))}
         (tmp / "init.json").write_text(json.dumps(init, indent=1) + "\n")
         write_joint_csv(tmp / "truth.csv", truth, arm)

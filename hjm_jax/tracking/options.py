@@ -10,7 +10,7 @@ import numpy as np
 
 from hjm_jax.errors import InputError
 from hjm_jax.joints import JOINTS, ROOTS, Chain, chain
-from hjm_jax.settings import Settings
+from hjm_jax.settings import KEYPOINT_REGIONS, Settings
 
 METHODS = ("hjm", "naive")
 DEFAULT_CHUNK = 64
@@ -115,7 +115,11 @@ def resolve(
     check_positive_whole("chunk_size", chunk_size)
     check_memory(particles * at_once, method, root, settings, views)
     tracked = chain(root)
-    scored = {j for t in settings.likelihood.terms for j in t.factors}
+    # Keypoint terms score only where a sequence has keypoints: every tracked joint needs
+    # another.
+    scored = {
+        j for t in settings.likelihood.terms for j in t.factors if t.region not in KEYPOINT_REGIONS
+    }
     for arm_joint in tracked.tracked:
         if arm_joint not in scored:
             raise InputError(

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 
-from hjm_jax.arm.model import ArmModel
+from hjm_jax.arm.model import ArmModel, Observation
 from hjm_jax.arm.scene import Scene, make_scene
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import Filter, FilterState, StepInfo, scan_frames
@@ -32,11 +32,12 @@ class Static(NamedTuple):
     method: str
     chain: Chain
     num_particles: int  # N per joint (the naive filter uses N^K whole-arm particles)
+    keypoints: bool = False  # the sequence has keypoints, used as evidence
 
 
 def make_filter(scene: Scene, static: Static) -> Filter:
     """The HJM or the naive filter over the arm model of `scene`."""
-    model = ArmModel(scene, static.settings, static.chain)
+    model = ArmModel(scene, static.settings, static.chain, static.keypoints)
     s = static.settings
     common = dict(
         resampler=s.resampling.method,
@@ -67,7 +68,9 @@ def start(
 ) -> tuple[Scene, FilterState]:
     """The scene (references from frame 0 and the given pose) and the initial state."""
     pose = pose.astype(jnp.float32)
-    scene = make_scene(static.settings, static.chain, frame0, cameras, pose, view_weights, traced)
+    scene = make_scene(
+        static.settings, static.chain, frame0, cameras, pose, view_weights, traced, static.keypoints
+    )
     tracked = pose[np.asarray(static.chain.tracked)]
     state = make_filter(scene, static).init(jax.random.PRNGKey(0), tracked)
     return scene, state
@@ -77,14 +80,17 @@ def run_chunk(
     key: PRNGKeyArray,
     state: FilterState,
     frames: UInt32[Array, "chunk views height width"],
+    keypoints: Float[Array, "chunk views people 2 3 3"] | None,
     frame_indices: Int[Array, " chunk"],
     valid: Bool[Array, " chunk"],
     scene: Scene,
     *,
     static: Static,
 ) -> tuple[FilterState, tuple[Float[Array, "chunk joints 3"], StepInfo]]:
-    """Filter one chunk of packed frames in one scan (padded frames masked by `valid`)."""
-    return scan_frames(make_filter(scene, static).step, key, state, frames, frame_indices, valid)
+    """Filter one chunk of packed frames (and their keypoints, None without) in one scan,
+    padded frames masked by `valid`."""
+    step = make_filter(scene, static).step
+    return scan_frames(step, key, state, Observation(frames, keypoints), frame_indices, valid)
 
 
 # The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion

@@ -41,9 +41,10 @@ class _OneDevice:
         )
         return scene, state, key
 
-    def run(self, key, state, frames, ts, valid, scene, static):
+    def run(self, key, state, frames, keypoints, ts, valid, scene, static):
+        kp = None if keypoints is None else keypoints[0]
         state, out = programs.run_chunk_jit(
-            key, state, jax.device_put(frames[0]), ts[0], valid[0], scene, static=static
+            key, state, jax.device_put(frames[0]), kp, ts[0], valid[0], scene, static=static
         )
         return state, [out]
 
@@ -75,7 +76,7 @@ class _Sharded:
         keys = [jax.device_put(key, d) for d in self.devices[: len(cameras)]]
         return scenes, states, keys
 
-    def run(self, keys, states, frames, ts, valid, scenes, static):
+    def run(self, keys, states, frames, keypoints, ts, valid, scenes, static):
         new_states, outs = [], []
         for b, device in enumerate(self.devices[: len(states)]):
             put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
@@ -83,6 +84,7 @@ class _Sharded:
                 keys[b],
                 states[b],
                 put(frames[b]),
+                None if keypoints is None else put(keypoints[b]),
                 put(ts[b]),
                 put(valid[b]),
                 scenes[b],
@@ -110,8 +112,10 @@ def drive(
     lead = real[0]
     num, views, (height, width) = len(seqs), lead.num_views, lead.padded_shape
     chunk = options.chunk_size
+    # Keypoints are evidence where the sequences have them (a batch groups alike ones).
+    with_keypoints = any(s.has_keypoints for s in real)
     static = programs.Static(
-        options.settings.static(), options.method, options.chain, options.particles
+        options.settings.static(), options.method, options.chain, options.particles, with_keypoints
     )
     traced = options.settings.traced()
     devices = _Sharded() if sharded else _OneDevice()
@@ -181,7 +185,12 @@ def drive(
             np.broadcast_to(np.arange(done, done + chunk, dtype=np.int32), (num, chunk))
         )
         valid = np.arange(chunk)[None, :] < counts[:, None]
-        state, out = devices.run(keys, state, frames, ts, valid, scene, static)
+        keypoints = None
+        if with_keypoints:
+            keypoints = np.stack(
+                [(s or lead).keypoint_chunk(done, chunk) for s in seqs]
+            )  # padding entries' frames are masked out, whatever their keypoints
+        state, out = devices.run(keys, state, frames, keypoints, ts, valid, scene, static)
         if pending is not None:
             collect(pending)
         pending = (int(counts.sum()), out)
@@ -248,7 +257,8 @@ def run_streams(
 ) -> list[Track]:
     """Track many sequences, `batch_size` at once over all local devices.
 
-    Sequences with the same number of views and padded frame size are grouped; a group is
+    Sequences with the same number of views and padded frame size, with or without
+    keypoints, are grouped; a group is
     cut into programs of one sequence per local device (padded with masked empty entries),
     and `batch_size` / devices such programs (at most two per CPU core) run at once, each
     driven from its own host thread. A failing stream stops the others at their next chunk
@@ -257,7 +267,7 @@ def run_streams(
     width = jax.local_device_count()  # sequences per program: one per device
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(seqs):
-        groups.setdefault((s.num_views, s.padded_shape), []).append(i)
+        groups.setdefault((s.num_views, s.padded_shape, s.has_keypoints), []).append(i)
     jobs = [m[i : i + width] for m in groups.values() for i in range(0, len(m), width)]
     lock, stop = threading.Lock(), threading.Event()
 
