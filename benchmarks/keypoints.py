@@ -29,29 +29,13 @@ import suite
 import hjm_jax as hjm
 from hjm_jax.data.calibration import project_points
 from hjm_jax.data.geometry import triangulate
-from hjm_jax.scenes.motions import built_in
-from hjm_jax.scenes.synth import synthesise
 
 ROOT = suite.DEFAULT_ROOT.parent / "hjm-suite-keypoints"
 
 
 def render(root: Path, motion: str, seed: int, views: int, frames: int) -> Path:
-    """One realistic sequence with OpenPose-style keypoints (cached)."""
-    out = root / suite.folder_name(motion, seed, views)
-    if (out / "truth.csv").is_file():
-        return out
-    synthesise(
-        built_in(motion, frames, 60.0, seed),
-        out,
-        views=views,
-        seed=2000 + seed,
-        background="photo",
-        distance=(3000.0, 5000.0),
-        clothing="plain",
-        occluders=int(seed % 2),
-        keypoints="openpose",
-    )
-    return out
+    """One realistic sequence with OpenPose-style keypoints (cached), scenes of their own."""
+    return suite.render(root, motion, seed, views, frames, keypoints="openpose", render_seed=2000)
 
 
 def keypoints_only(settings: hjm.Settings) -> hjm.Settings:

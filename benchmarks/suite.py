@@ -31,8 +31,18 @@ def folder_name(motion: str, seed: int, views: int) -> str:
     return f"{motion}-s{seed}-v{views}"
 
 
-def render(root: Path, motion: str, seed: int, views: int, frames: int) -> Path:
-    """One realistic sequence (cached: rendered only if its folder is missing)."""
+def render(
+    root: Path,
+    motion: str,
+    seed: int,
+    views: int,
+    frames: int,
+    *,
+    keypoints: str | None = None,
+    render_seed: int = 1000,
+) -> Path:
+    """One realistic sequence (cached: rendered only if its folder is missing); the scene's
+    draws from `render_seed + seed`, with simulated `keypoints` ("csv", "openpose") if asked."""
     out = root / folder_name(motion, seed, views)
     if (out / "truth.csv").is_file():
         return out
@@ -41,11 +51,12 @@ def render(root: Path, motion: str, seed: int, views: int, frames: int) -> Path:
         points,
         out,
         views=views,
-        seed=1000 + seed,
+        seed=render_seed + seed,
         background="photo",
         distance=(3000.0, 5000.0),
         clothing="plain",
         occluders=int(seed % 2),  # every other seed has a pole or bar in front
+        keypoints=keypoints,
     )
     return out
 

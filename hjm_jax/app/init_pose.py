@@ -210,15 +210,16 @@ def keypoint_bones(keypoints: list, cameras: list[Camera], most: int = 200):
 
 
 def run(args: Any) -> int:
-    from hjm_jax.data.sequence import load_cameras, sequence_keypoints
+    from hjm_jax.data.sequence import load_cameras
 
     if bool(args.pixels) == bool(args.from_keypoints):
         raise InputError(
             "--pixels: give a CLICKS.json of the joints' pixel positions, or --from-keypoints"
         )
     seq = Path(args.seq)
-    names, cameras = load_cameras(seq)
-    keypoints = sequence_keypoints(seq, args.arm, args.skeleton) if args.from_keypoints else None
+    names, cameras, keypoints = load_cameras(
+        seq, args.arm, args.skeleton, keypoints=args.from_keypoints
+    )
     given = [Path(args.pixels)] if args.pixels else []
     inputs = [*given, *recording_files(seq)]
     out = output_file(args.out or str(seq / "init.json"), "--out", inputs)

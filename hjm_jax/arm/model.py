@@ -29,6 +29,7 @@ from hjm_jax.arm.scene import Scene, scoring
 from hjm_jax.arm.terms import (
     Evidence,
     fold,
+    keypoint_std_px,
     pick_person,
     reduce_views,
     template_kernel,
@@ -37,7 +38,7 @@ from hjm_jax.arm.terms import (
 from hjm_jax.arm.views import share_views, view_visibility
 from hjm_jax.filters.base import JointContext, Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
-from hjm_jax.settings import REGION_KINDS, Settings
+from hjm_jax.settings import Settings
 
 
 class Observation(NamedTuple):
@@ -75,13 +76,14 @@ class ArmModel:
         self.lost_similarity = scene.lost_similarity
         self.scoring = scoring(settings, chain, keypoints)
         self.table = self.scoring.table
+        # The table scores keypoints (the sequence has them and their terms weigh).
+        self.keypoint_terms = any(t.kind == "density" for t in self.table.terms)
         variances = jnp.asarray(settings.dynamics.step_variance, jnp.float32)
         self.step_tril = jnp.diag(jnp.sqrt(variances))
         # One view sees little of depth: several settings act differently there.
         self.one_view = scene.references.shape[0] == 1
         self.depth_gain = settings.dynamics.depth_velocity_gain if self.one_view else 1.0
         self._tracked = jnp.asarray(chain.tracked, jnp.int32)
-        self._parents = jnp.asarray(chain.parents, jnp.int32)
 
     def _arm_joint(self, j):
         """Tracked joint j's arm joint: an int for a Python j, traced for a traced one."""
@@ -287,7 +289,7 @@ class ArmModel:
         return (
             getattr(ctx.obs, "keypoints", None) is not None
             and self.settings.proposal.keypoint_fraction > 0
-            and any(REGION_KINDS[t.region].compare == "keypoint" for t in self.table.terms)
+            and self.keypoint_terms
         )
 
     def _from_keypoints(self, key, ctx: JointContext, x, means, spread, wide):
@@ -306,12 +308,7 @@ class ArmModel:
         nearer = jnp.sum((other[:2] - predicted) ** 2) < jnp.sum((own[v, :2] - predicted) ** 2)
         swapped = (other[2] > 0) & nearer
         own = own.at[v, :2].set(jnp.where(swapped, other[:2], own[v, :2]))
-        lk = self.settings.likelihood
-        std = lk.keypoint_std * camera.K[0, 0] / scene.geometry.depths0[v, arm_joint]
-        centre = jnp.broadcast_to(scene.shoulder, (3,))  # below a fixed shoulder
-        if ctx.parent_now is not None:
-            centre = jnp.where(ctx.root, centre, ctx.parent_now[0])
-        radius = scene.bones[jnp.maximum(arm_joint - 1, 0)]
+        std = keypoint_std_px(self.settings.likelihood, scene.cameras, scene.geometry, arm_joint)
         tril = spread * self.noise_tril(ctx.j, ctx.model_state)
         # A tracked shoulder has no sphere to meet: its detection is not drawn from.
         detection = jnp.where(arm_joint == 0, own[v] * jnp.asarray([1.0, 1.0, 0.0]), own[v])
@@ -320,8 +317,8 @@ class ArmModel:
             self.settings.proposal,
             camera,
             detection,
-            jnp.maximum(std, 1.0),
-            (centre, radius),
+            std[v],
+            self._sphere(arm_joint, ctx.current),
             x,
             means,
             tril,
@@ -397,13 +394,15 @@ class ArmModel:
         return arm_joint, which, max(max(self.table.terms[i].joints) for i in which)
 
     def _sphere(self, arm_joint, current):
-        """(centre, radius) of an arm joint's bone-length sphere at this frame (None for a
-        tracked shoulder)."""
-        if arm_joint == 0:
-            return None
-        parent = ARM_PARENTS[arm_joint]
-        centre = self._arm_pose(current)[parent]
-        return centre, self.scene.bones[arm_joint - 1]
+        """(centre, radius) of an arm joint's bone-length sphere at this frame: None for a
+        Python 0 (a shoulder has none); for a traced arm joint, the shoulder's entry is
+        the upper arm's sphere, to be masked by the caller."""
+        if isinstance(arm_joint, int):
+            if arm_joint == 0:
+                return None
+            return self._arm_pose(current)[ARM_PARENTS[arm_joint]], self.scene.bones[arm_joint - 1]
+        parent = jnp.maximum(arm_joint - 1, 0)  # the chain's parent, ARM_PARENTS
+        return self._arm_pose(current)[parent], self.scene.bones[parent]
 
     def view_weights(self, which, pose):
         """(T, V) weights of the factor's terms in every view at `pose` (`view_weighting`),
@@ -428,16 +427,17 @@ class ArmModel:
     def _score_at(self, j: int, ctx: JointContext, x) -> Scored:
         arm_joint, which, reach = self._factor(j)
         current, state = ctx.current, ctx.model_state
+        evidence = self._evidence(ctx.obs, state)
 
         def per_view(point):
             pose = self._pose_for(arm_joint, point, current, state, reach)
-            return self._view_scores(which, pose, ctx.obs, state)
+            return view_scores(self.scoring, which, evidence, pose)
 
         scores = jax.vmap(per_view)(x)
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, state, reach)
         weights = self.view_weights(which, centre)
         scored = self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
-        keypoints = self._evidence(ctx.obs, state).keypoints
+        keypoints = evidence.keypoints
         if keypoints is None or not any(t.kind == "density" for t in self._terms(which)):
             return scored
         # A joint its keypoints see is not lost, whatever the images say: its likelihood is
@@ -483,10 +483,8 @@ class ArmModel:
         arm_joint = self._arm_joint(ctx.j)
         if not e.onto_sphere or (isinstance(arm_joint, int) and arm_joint == 0):
             return point
-        parent = self.parents[ctx.j] if isinstance(ctx.j, int) else self._parents[ctx.j]
-        centre = jnp.where(parent < 0, self.scene.shoulder, ctx.current[jnp.maximum(parent, 0)])
-        radius = self.scene.bones[jnp.maximum(arm_joint - 1, 0)]
-        return jnp.where(arm_joint == 0, point, sphere_project(point, centre, radius))
+        on = sphere_project(point, *self._sphere(arm_joint, ctx.current))
+        return jnp.where(arm_joint == 0, point, on)
 
     def refine(self, ctx: JointContext, estimate):
         """Gradient refinement (`Refinement.steps` > 0) of the joint's estimate on its soft

@@ -199,6 +199,13 @@ def keypoint_density(
     return own[:, 2] * (jnp.log(dens + floor) - jnp.log(1.0 - swap + floor))
 
 
+def keypoint_std_px(likelihood: Likelihood, cameras: Camera, geometry: Geometry, joint):
+    """(V,) the keypoint detector's std in each view's pixels for an arm joint:
+    `keypoint_std` mm at the joint's frame-0 depth, at least 1 px."""
+    std = likelihood.keypoint_std * cameras.K[:, 0, 0] / geometry.depths0[:, joint]
+    return jnp.maximum(std, 1.0)
+
+
 def keypoint_scores(likelihood, cameras, terms, pose, keypoints, geometry):
     """(T, V) keypoint densities of the terms' joints (`keypoint_density`); 0 in a view
     where the joint is behind the camera. `keypoints` (V, 2, 3, 3): the person picked in
@@ -207,8 +214,8 @@ def keypoint_scores(likelihood, cameras, terms, pose, keypoints, geometry):
     out = []
     for t in terms:
         (j,) = t.joints
-        std = likelihood.keypoint_std * cameras.K[:, 0, 0] / geometry.depths0[:, j]
-        dens = keypoint_density(likelihood, uv[:, j], keypoints[:, :, j], jnp.maximum(std, 1.0))
+        std = keypoint_std_px(likelihood, cameras, geometry, j)
+        dens = keypoint_density(likelihood, uv[:, j], keypoints[:, :, j], std)
         out.append(jnp.where(visible[:, j], dens, 0.0))
     return jnp.stack(out)
 

@@ -426,39 +426,38 @@ def view_folders(folder: Path) -> list[Path]:
     return cams or [folder]
 
 
-def load_cameras(path: str | os.PathLike) -> tuple[list[str], list[Camera]]:
-    """The view names (`cam0`, ... ; a single view at the top is `cam0`) and cameras of a
-    sequence folder, which need not hold init.json yet (`hjm init`)."""
+def load_cameras(
+    path: str | os.PathLike,
+    arm: str = "right",
+    skeleton: str | None = None,
+    keypoints: bool = False,
+) -> tuple[list[str], list[Camera], list[np.ndarray | None] | None]:
+    """The view names (`cam0`, ... ; a single view at the top is `cam0`), cameras and, with
+    `keypoints`, each view's keypoints of a sequence folder which need not hold init.json
+    yet (`hjm init`); each view's frames are opened once. With `keypoints`, InputError
+    when no view has any."""
     folder = Path(path)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
     view_dirs = view_folders(folder)
-    sizes = []
+    sources: list[FrameSource | None] = []
     for d in view_dirs:
         try:
-            h, w = _frame_source(d).shape
-            sizes.append((w, h))
+            sources.append(_frame_source(d))
         except InputError:
-            sizes.append(None)  # no frames yet: the camera file must give the size
+            sources.append(None)  # no frames yet: the camera file must give the size
+    sizes = [None if v is None else (v.shape[1], v.shape[0]) for v in sources]
     names = ["cam0"] if view_dirs == [folder] else [d.name for d in view_dirs]
-    return names, sequence_cameras(folder, view_dirs, sizes)
-
-
-def sequence_keypoints(
-    path: str | os.PathLike, arm: str = "right", skeleton: str | None = None
-) -> list[np.ndarray | None]:
-    """Each view's keypoints of a sequence folder that need not hold init.json yet (`hjm
-    init --from-keypoints`); InputError when no view has any."""
-    folder = Path(path)
-    view_dirs = view_folders(folder)
-    out = []
-    for d in view_dirs:
-        view = _frame_source(d)
-        size = (view.shape[1], view.shape[0])
-        out.append(view_keypoints(d, arm, view.num_frames, size, skeleton))
-    if all(k is None for k in out):
+    cameras = sequence_cameras(folder, view_dirs, sizes)
+    if not keypoints:
+        return names, cameras, None
+    found = []
+    for d, v in zip(view_dirs, sources, strict=True):
+        v = v or _frame_source(d)  # keypoints are checked against the frames: a view needs them
+        found.append(view_keypoints(d, arm, v.num_frames, (v.shape[1], v.shape[0]), skeleton))
+    if all(k is None for k in found):
         raise InputError(f"{folder}: no keypoints.csv or keypoints/ beside any view")
-    return out
+    return names, cameras, found
 
 
 def load_sequence(
