@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import os
+import select
+import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -80,6 +85,13 @@ def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarra
     return np.stack([np.broadcast_to(shoulder, elbow.shape), elbow, wrist], 1)
 
 
+def scale_camera(cam: Camera, scale: float) -> Camera:
+    """`cam` with its image `scale` times the size (the same field of view and distortion)."""
+    K = np.diag([scale, scale, 1.0]) @ np.asarray(cam.K, float)
+    w, h = cam.size
+    return cam._replace(K=K, width=round(w * scale), height=round(h * scale))
+
+
 def scaled_camera(scale: float = 0.5) -> Camera:
     """The SPEC camera at `scale` times its 640 x 480 resolution."""
     d = dict(SPEC_CAMERA)
@@ -109,9 +121,10 @@ def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, sc
     return frames, cam, truth
 
 
-def rendered_views(num_frames: int, seed: int, views: int, hide=()):
+def rendered_views(num_frames: int, seed: int, views: int, hide=(), scale: float = 1.0):
     """(frames per view, cameras, truth) of the swing motion seen by `views` cameras placed
-    around it (640 x 480, skew and distortion); in frames `hide` a grey board covers the arm."""
+    around it (640 x 480 times `scale`, skew and distortion); in frames `hide` a grey board
+    covers the arm."""
     from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
     from hjm_jax.scenes.synth import place_cameras
 
@@ -121,6 +134,8 @@ def rendered_views(num_frames: int, seed: int, views: int, hide=()):
         {"right_shoulder": truth[:, 0], "right_elbow": truth[:, 1], "right_wrist": truth[:, 2]}
     )
     cams = place_cameras(np.concatenate(list(body.values())), views, rng)
+    if scale != 1.0:
+        cams = [scale_camera(cam, scale) for cam in cams]
     look = Look.random(rng)
     videos = []
     for cam in cams:
@@ -143,3 +158,28 @@ def cover_arm(frames: np.ndarray, cam: Camera, truth: np.ndarray, hide) -> np.nd
         hi = np.ceil(px.max(0) + 25).astype(int)
         frames[t, lo[1] : hi[1], lo[0] : hi[0]] = (128, 128, 128)
     return frames
+
+
+_IN_CREATE, _IN_MOVED_TO = 0x100, 0x80
+
+
+def wait_for_file(path: Path, proc, timeout: float = 300.0) -> None:
+    """Block until `path` appears in its (existing) folder, woken by the kernel's inotify
+    event for the folder (a file created or renamed into it), not by polling; fails if
+    `proc` (a `subprocess.Popen`) ends first or `timeout` seconds pass."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = libc.inotify_init1(os.O_NONBLOCK | os.O_CLOEXEC)
+    assert fd >= 0, os.strerror(ctypes.get_errno())
+    try:
+        watch = libc.inotify_add_watch(fd, bytes(path.parent), _IN_CREATE | _IN_MOVED_TO)
+        assert watch >= 0, os.strerror(ctypes.get_errno())
+        deadline = time.monotonic() + timeout
+        while not path.exists():
+            left = deadline - time.monotonic()
+            assert left > 0, f"{path.name} not written in {timeout:.0f} s"
+            assert proc.poll() is None, f"the process ended ({proc.returncode}) first"
+            # woken by the event; at least once a second to see whether the process lives
+            if select.select([fd], [], [], min(left, 1.0))[0]:
+                os.read(fd, 1 << 16)
+    finally:
+        os.close(fd)

@@ -6,7 +6,9 @@
 Each mutant changes one operator or constant of one module (+ and -, * and /, < and <=,
 > and >=, == and !=, `and` and `or`, a number n to n + 1, True and False, a unary minus
 dropped), in a scratch copy of the repository; the module's tests then run against it in a
-fresh interpreter. A mutant no test notices "survives" and is listed with its line.
+fresh interpreter. The unmutated code runs first and must pass; then a mutant is killed only
+when a test fails (pytest's exit status 1: not a collection error, a missing test or a hang,
+which are reported as such). A mutant no test notices "survives" and is listed with its line.
 
 Why not mutmut: mutmut 3 switches mutants inside forked copies of one process, and a jitted
 function's compiled program (traced once, before the fork) would keep running the original
@@ -175,49 +177,62 @@ def _nodes(tree):
                 yield (node,)
 
 
-def run(module: str, scratch: Path) -> tuple[int, list[tuple[int, str]]]:
+# pytest's exit statuses: 0 every test passed, 1 some test failed; anything else (2 a
+# collection error or interruption, 3 an internal error, 4 a usage error, 5 no test collected)
+# says nothing about the mutant's behaviour.
+PASSED, FAILED = 0, 1
+
+
+def outcome(returncode: int | None) -> str:
+    """A mutant's outcome from its test run's exit status (None: the run timed out)."""
+    if returncode == FAILED:
+        return "killed"
+    if returncode == PASSED:
+        return "SURVIVED"
+    return "timeout" if returncode is None else f"error (pytest exit {returncode})"
+
+
+def run_tests(tests: list[str], scratch: Path) -> int | None:
+    """The tests in a fresh interpreter on the scratch copy; pytest's exit status, or None
+    when they run past the limit."""
+    try:
+        return subprocess.run(
+            [sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider"]
+            + tests,
+            cwd=scratch,
+            env={"PYTHONPATH": str(scratch), "PATH": "/usr/bin:/bin", "HOME": str(scratch)},
+            capture_output=True,
+            text=True,
+            timeout=600,
+        ).returncode
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def run(module: str, scratch: Path) -> tuple[int, dict[str, list[tuple[int, str]]]]:
+    """Mutate `module` site by site; (mutants, {outcome: [(line, what)]}) for every outcome
+    but "killed"."""
     tests, functions = TARGETS[module]
     path = scratch / module
     original = path.read_text()
-    survivors = []
+    baseline = run_tests(tests, scratch)
+    if baseline != PASSED:
+        raise SystemExit(f"{module}: the unmutated code does not pass {tests}: {outcome(baseline)}")
+    others: dict[str, list[tuple[int, str]]] = {}
     found = sites(ast.parse(original), functions)
-    print(f"{module}: {len(found)} mutants", flush=True)
+    print(f"{module}: {len(found)} mutants (the unmutated code passes)", flush=True)
     for line, what, (index, how) in found:
         path.write_text(mutate(original, index, how))
         start = time.monotonic()
         try:
-            result = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "pytest",
-                    "-x",
-                    "-q",
-                    "-n",
-                    "0",
-                    "-p",
-                    "no:cacheprovider",
-                    *tests,
-                ],
-                cwd=scratch,
-                env={"PYTHONPATH": str(scratch), "PATH": "/usr/bin:/bin", "HOME": str(scratch)},
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-            killed = result.returncode != 0
-        except subprocess.TimeoutExpired:
-            killed = True  # a mutant that hangs the tests is noticed too
+            result = outcome(run_tests(tests, scratch))
         finally:
             path.write_text(original)
-        print(
-            f"  line {line:4d}  {what:<24} {'killed' if killed else 'SURVIVED'}"
-            f"  ({time.monotonic() - start:.0f} s)",
-            flush=True,
-        )
-        if not killed:
-            survivors.append((line, what))
-    return len(found), survivors
+        seconds = time.monotonic() - start
+        print(f"  line {line:4d}  {what:<24} {result}  ({seconds:.0f} s)", flush=True)
+        if result != "killed":
+            others.setdefault(result, []).append((line, what))
+    return len(found), others
 
 
 def main() -> None:
@@ -226,11 +241,12 @@ def main() -> None:
         scratch = Path(tmp) / "repo"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(scratch)], check=True)
         summary = {module: run(module, scratch) for module in chosen}
-    print("\nsurvivors:")
-    for module, (total, survivors) in summary.items():
-        print(f"{module}: {total - len(survivors)} of {total} killed")
-        for line, what in survivors:
-            print(f"  line {line}: {what}")
+    print("\nnot killed:")
+    for module, (total, others) in summary.items():
+        print(f"{module}: {total - sum(map(len, others.values()))} of {total} killed")
+        for result, where in others.items():
+            for line, what in where:
+                print(f"  line {line}: {what}: {result}")
 
 
 if __name__ == "__main__":

@@ -1,16 +1,17 @@
 """Batches: `track_batch` equals `track` per sequence, sharding over devices changes nothing,
 `hjm batch` writes every track and the summary and reports broken sequences."""
 
+import contextlib
 import json
 import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import wait_for_file
 from test_io import make_folder
 
 import hjm_jax as hjm
@@ -147,10 +148,16 @@ def test_a_stream_that_fails_stops_the_batch_with_its_own_error(seqs):
         )
 
 
-def _free_port() -> int:
+@contextlib.contextmanager
+def _reserved_port():
+    """A localhost port that stays bound (SO_REUSEPORT, not listening) while the block runs:
+    no other socket of this machine is handed it meanwhile, and the coordinator's server
+    (gRPC binds with SO_REUSEPORT too) can still take it: no gap between choosing a port and
+    using it for another test's coordinator to fall into."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         s.bind(("localhost", 0))
-        return s.getsockname()[1]
+        yield s.getsockname()[1]
 
 
 def test_hjm_batch_over_two_processes_matches_one(tmp_path, scene_sequence):
@@ -162,26 +169,26 @@ def test_hjm_batch_over_two_processes_matches_one(tmp_path, scene_sequence):
         make_folder(root / f"s{i}", frames[:n], cam, truth[:n])
     opts = ["--particles", "20", "--root", "fixed", "--batch-size", "2"]
     assert main(["batch", str(root), "--out", str(tmp_path / "one"), *opts]) == 0
-    port = _free_port()
     cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
-    procs = [
-        subprocess.Popen(
-            [*cmd, "batch", str(root), "--out", str(tmp_path / "two"), *opts]
-            + [
-                "--coordinator",
-                f"localhost:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                str(i),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for i in range(2)
-    ]
-    outs = [p.communicate(timeout=300) for p in procs]
+    with _reserved_port() as port:
+        procs = [
+            subprocess.Popen(
+                [*cmd, "batch", str(root), "--out", str(tmp_path / "two"), *opts]
+                + [
+                    "--coordinator",
+                    f"localhost:{port}",
+                    "--num-processes",
+                    "2",
+                    "--process-id",
+                    str(i),
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for i in range(2)
+        ]
+        outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "tracked 5 of 5 sequences" in outs[0][0]
     assert "process 1: tracked its share" in outs[1][0]
@@ -275,16 +282,14 @@ def test_resume_finishes_a_killed_run_with_the_same_summary(tmp_path, scene_sequ
     assert main(["batch", str(root), "--out", str(whole), *opts]) == 0
     out = tmp_path / "out"
     cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
+    out.mkdir()
     proc = subprocess.Popen(
         [*cmd, "batch", str(root), "--out", str(out), *opts],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.monotonic() + 300
-        while not (out / "s0.csv").exists() and proc.poll() is None:
-            assert time.monotonic() < deadline, "no track written in 300 s"
-            time.sleep(0.05)
+        wait_for_file(out / "s0.csv", proc)
         proc.kill()
     finally:
         proc.wait(timeout=60)
@@ -320,22 +325,51 @@ class _Store:
         return self.data[key]
 
 
-def test_exchange_gathers_in_order_and_names_a_process_that_stopped():
+class _Clock:
+    """A stand-in for the `time` module: `sleep` moves `monotonic` on, nothing waits."""
+
+    def __init__(self):
+        self.now, self.sleeps = 1000.0, 0
+
+    def monotonic(self):
+        return self.now
+
+    def sleep(self, seconds):
+        self.now += seconds
+        self.sleeps += 1
+
+
+def test_exchange_gathers_in_order_and_names_a_process_that_stopped(monkeypatch):
     from hjm_jax.app import distributed
 
+    clock = _Clock()
+    monkeypatch.setattr(distributed, "time", clock)
     store = _Store()
     store.key_value_set("hjm/result/1", json.dumps({"rows": [1]}))
     store.key_value_set("hjm/result/2", json.dumps({"rows": [2]}))
     got = distributed.exchange(store, 0, 3, {"rows": [0]}, dead_after=1.0)
-    assert got == [{"rows": [0]}, {"rows": [1]}, {"rows": [2]}]
-    # process 2 gave nothing, and its beat does not move: named after dead_after seconds
+    assert got == [{"rows": [0]}, {"rows": [1]}, {"rows": [2]}] and clock.sleeps == 0
+    # process 2 gave nothing, and its beat does not move: named once dead_after has passed
     store = _Store()
     store.key_value_set("hjm/result/1", json.dumps({}))
     store.key_value_set("hjm/beat/2", "7")
-    start = time.monotonic()
+    start = clock.now
     with pytest.raises(distributed.ProcessLost, match="no sign of life") as e:
-        distributed.exchange(store, 0, 3, {}, dead_after=0.5)
-    assert e.value.ranks == [2] and 0.5 <= time.monotonic() - start < 5.0
+        distributed.exchange(store, 0, 3, {}, dead_after=5.0)
+    assert e.value.ranks == [2] and 5.0 < clock.now - start <= 5.0 + 0.2 + 1e-9
+
+    # a beat that moves keeps a slow process alive past dead_after; its result then arrives
+    class _Slow(_Store):
+        def key_value_try_get(self, key):
+            if key == "hjm/beat/1":
+                return str(clock.sleeps)  # it beats between every two polls
+            if key == "hjm/result/1" and clock.now - start >= 30.0:
+                return json.dumps({"rows": [1]})
+            return super().key_value_try_get(key)
+
+    start = clock.now
+    got = distributed.exchange(_Slow(), 0, 2, {"rows": [0]}, dead_after=5.0)
+    assert got == [{"rows": [0]}, {"rows": [1]}] and clock.now - start >= 30.0
     with pytest.raises(distributed.ProcessLost, match="coordinator is unreachable") as e:
         distributed.exchange(_Store(broken=True), 1, 2, {}, dead_after=0.5)
     assert e.value.ranks == [0]
@@ -356,8 +390,7 @@ def test_a_killed_process_makes_the_others_exit_2_and_resume_finishes(tmp_path, 
     out = tmp_path / "two"
     env = dict(os.environ, HJM_PEER_TIMEOUT="10")
 
-    def start(extra=()):
-        port = _free_port()
+    def start(port, extra=()):
         return [
             subprocess.Popen(
                 [*cmd, "batch", str(root), "--out", str(out), *opts, *extra]
@@ -371,24 +404,24 @@ def test_a_killed_process_makes_the_others_exit_2_and_resume_finishes(tmp_path, 
             for i in range(2)
         ]
 
-    procs = start()
-    try:
-        deadline = time.monotonic() + 300
-        # process 1 tracks s1, s3, s5: kill it after its first
-        while not (out / "s1.csv").exists():
-            assert time.monotonic() < deadline and procs[1].poll() is None
-            time.sleep(0.05)
-        procs[1].kill()
-        _, err0 = procs[0].communicate(timeout=120)
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait(timeout=60)
+    out.mkdir()
+    with _reserved_port() as port:
+        procs = start(port)
+        try:
+            # process 1 tracks s1, s3, s5: kill it after its first
+            wait_for_file(out / "s1.csv", procs[1])
+            procs[1].kill()
+            _, err0 = procs[0].communicate(timeout=120)
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait(timeout=60)
     assert procs[0].returncode == 2, err0
     assert err0.count("\n") == 1 and "process 1 stopped" in err0 and "--resume" in err0, err0
     assert not (out / "hjm-batch-summary.csv").exists()
-    procs = start(["--resume"])
-    outs = [p.communicate(timeout=300) for p in procs]
+    with _reserved_port() as port:
+        procs = start(port, ["--resume"])
+        outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     for i in range(6):
         assert (out / f"s{i}.csv").read_bytes() == (tmp_path / "one" / f"s{i}.csv").read_bytes()
