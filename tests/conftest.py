@@ -1,5 +1,8 @@
 """Strict by default: strict dtype promotion, the package's own warnings as errors (pyproject).
-Programs compiled for a short compilation (below)."""
+Two passes (README, Tests): the tests marked `exact` (results compared bit for bit, and an
+end-to-end track per filter) at the package's own compilation, XLA's defaults,
+`HJM_TEST_XLA_DEFAULTS=1 python -m pytest -m exact`; every other test compiled for a short
+compilation (below), `python -m pytest`, which leaves the exact ones to that pass."""
 
 import os
 
@@ -11,7 +14,8 @@ os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
 # time, the frames about as fast, results the same up to last-bit rounding (measured:
 # README, Tests). The package keeps XLA's defaults; HJM_TEST_XLA_DEFAULTS=1 tests with them.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
-if not os.environ.get("HJM_TEST_XLA_DEFAULTS"):
+XLA_DEFAULTS = bool(os.environ.get("HJM_TEST_XLA_DEFAULTS"))
+if not XLA_DEFAULTS:
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import tempfile  # noqa: E402
@@ -21,11 +25,13 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-# The command lines the tests start in subprocesses keep JAX's persistent compilation cache in
-# a temporary folder of this run (shared by them), never in the user's home. Set after JAX is
-# imported, so this process itself keeps no persistent cache (its compile counts stay exact).
+# The tests and the command lines they start keep JAX's persistent compilation cache in a
+# temporary folder of this run, never in the user's home: a program one worker (or
+# subprocess) compiled, another loads. `helpers.count_compiles` counts a program loaded from
+# it as a compilation, so the no-recompilation tests still see every one.
 _CACHE = tempfile.TemporaryDirectory(prefix="hjm-test-jax-cache-")
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE.name
+jax.config.update("jax_compilation_cache_dir", _CACHE.name)
 
 
 @pytest.fixture(scope="session")
@@ -34,3 +40,23 @@ def scene_sequence():
     from helpers import rendered_sequence
 
     return rendered_sequence()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Without XLA's defaults the exact tests are deselected (not skipped): the flags above
+    could change what they compare, and they run in the pass at the package's compilation."""
+    if XLA_DEFAULTS:
+        return
+    exact = [item for item in items if item.get_closest_marker("exact")]
+    if exact:
+        config.hook.pytest_deselected(items=exact)
+        items[:] = [item for item in items if not item.get_closest_marker("exact")]
+
+
+def pytest_report_header(config):
+    if XLA_DEFAULTS:
+        return "compiled at XLA's defaults (HJM_TEST_XLA_DEFAULTS=1), the package's own"
+    return (
+        f"compiled with {TEST_XLA_FLAGS}; the tests marked exact are deselected here and run "
+        "at XLA's defaults: HJM_TEST_XLA_DEFAULTS=1 python -m pytest -m exact"
+    )

@@ -55,18 +55,25 @@ def random_camera(rng: np.random.Generator, skew: float = 0.0, distortion: bool 
 
 @contextlib.contextmanager
 def count_compiles():
-    """Count XLA backend compilations inside the block: `with count_compiles() as n: ...; n[0]`."""
+    """Count the programs compiled inside the block, by XLA or loaded from the persistent
+    compilation cache (the tests keep one): `with count_compiles() as n: ...; n[0]`."""
     count = [0]
 
-    def listener(event, duration, **kwargs):
+    def compiled(event, duration, **kwargs):
         if event == "/jax/core/compile/backend_compile_duration":
             count[0] += 1
 
-    jax.monitoring.register_event_duration_secs_listener(listener)
+    def loaded(event, **kwargs):
+        if event == "/jax/compilation_cache/cache_hits":
+            count[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(compiled)
+    jax.monitoring.register_event_listener(loaded)
     try:
         yield count
     finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
+        jax.monitoring.unregister_event_duration_listener(compiled)
+        jax.monitoring.unregister_event_listener(loaded)
 
 
 def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:

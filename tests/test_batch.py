@@ -32,6 +32,7 @@ def seqs(scene_sequence):
     ]
 
 
+@pytest.mark.exact
 def test_batch_matches_single_tracks(seqs):
     opts = dict(particles=40, root="fixed", seed=2)
     batch = hjm.track_batch(seqs, batch_size=4, chunk_size=16, **opts)
@@ -58,26 +59,31 @@ print(json.dumps({{"devices": jax.device_count(), "joints": [t.joints.tolist() f
 """
 
 
-def _run_sharded(devices: int, fraction: float = 0.0) -> dict:
+def _start_sharded(devices: int, fraction: float = 0.0) -> subprocess.Popen:
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
     env = dict(os.environ, XLA_FLAGS=flags.strip())
     code = SHARDED.format(tests=str(Path(__file__).parent), fraction=fraction)
-    out = subprocess.run(
+    return subprocess.Popen(
         [sys.executable, "-c", code],
         env=env,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        check=True,
-        timeout=600,
     )
-    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _result(proc: subprocess.Popen) -> dict:
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])
+
+
+@pytest.mark.exact
 @pytest.mark.parametrize("fraction", [0.25])  # with the image-driven proposals (off by default)
 def test_sharding_over_two_devices_changes_nothing(fraction):
     """Bit-identical with and without the image-driven proposals (whose rounding differed,
     and tracks diverged by up to 60 mm, when the devices ran one program over a mesh)."""
-    one, two = _run_sharded(1, fraction), _run_sharded(2, fraction)
+    one, two = map(_result, [_start_sharded(1, fraction), _start_sharded(2, fraction)])
     assert one["devices"] == 1 and two["devices"] == 2
     # Each device runs the single-sequence program on its own sequence: bit-identical.
     for a, b in zip(one["joints"], two["joints"], strict=True):
@@ -160,6 +166,7 @@ def _reserved_port():
         yield s.getsockname()[1]
 
 
+@pytest.mark.exact
 def test_hjm_batch_over_two_processes_matches_one(tmp_path, scene_sequence):
     """Two localhost processes (jax.distributed), each tracking its share: the same tracks
     as one process, every one written, one summary."""

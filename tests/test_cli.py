@@ -301,6 +301,7 @@ def test_a_failure_mid_run_writes_nothing(tmp_path, capsys, monkeypatch, scene_s
     assert sorted(p.name for p in seq.rglob("*")) == before
 
 
+@pytest.mark.exact
 def test_two_processes_write_the_same_csv(tmp_path, scene_sequence):
     """Determinism across processes, not just within one: `hjm track` twice in fresh
     interpreters (three views, shoulder tracked, every default setting), byte-identical."""

@@ -43,6 +43,7 @@ def cases(tmp_path_factory):
     }
 
 
+@pytest.mark.exact
 @pytest.mark.parametrize(
     "name",
     ["naive, shoulder fixed", "hjm, shoulder tracked, video file", "hjm, three views of two sizes"],
@@ -67,6 +68,7 @@ def test_chunking_and_batching_change_nothing(cases, name):
     )
 
 
+@pytest.mark.exact
 def test_the_naive_filters_blocked_likelihood_equals_the_unblocked(cases):
     """N^K = 144 whole-arm particles scored in blocks of 50 (`lax.map`, a remainder block
     included) or all at once: the same track, bit for bit."""

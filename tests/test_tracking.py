@@ -64,6 +64,7 @@ def test_accuracy_over_motions_and_seeds(seq, second, method, root, particles):
     assert errors[:, 1].mean() <= wrist_mean and errors[:, 1].max() <= wrist_worst, errors
 
 
+@pytest.mark.exact
 def test_same_seed_same_csv_and_chunking_never_changes_it(seq, tmp_path):
     paths = []
     for i, chunk in enumerate((64, 64, 7)):
