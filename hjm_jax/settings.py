@@ -610,6 +610,11 @@ class Settings(_Components):
             raise InputError(
                 "settings.proposal.image_fraction and keypoint_fraction: must be in [0, 1)"
             )
+        if p.image_fraction > 0 and p.image_term not in {t.name for t in lk.terms}:
+            raise InputError(
+                f"settings.proposal.image_term: {p.image_term!r} is not among "
+                "settings.likelihood.terms (image_fraction draws where the image looks like it)"
+            )
         if not 0 <= p.wide_fraction < 1 or not p.wide_std > 0:
             raise InputError("settings.proposal.wide_fraction must be in [0, 1), wide_std positive")
         if p.image_grid < 2 or not p.image_sharpness >= 0:

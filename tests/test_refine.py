@@ -156,59 +156,125 @@ def test_soft_likelihood_gradients_finite_at_borders_degenerate_and_behind(three
         assert np.all(np.isfinite(g)), name
 
 
-def test_refinement_raises_the_soft_likelihood_and_moves_towards_the_truth(three_views):
-    """From the true wrist displaced by 12 fixed random offsets of 25 mm (on its sphere):
-    the refined wrist's soft likelihood is never below the start's (the best point is kept)
-    and it ends nearer the truth in at least 9 of the 12 (measured: 12 of 12)."""
-    frames, cams, truth = three_views
-    s = Settings(refine_steps=8, refine_rate=6.0)
-    model = _model(s, frames, cams, truth[0])
-    current = jnp.asarray(truth[0], jnp.float32)
-    dyn = model.init_state(current)
-    weights = model.view_weights(model._factor(2)[1], current)
-    ctx = JointContext(2, current, None, None, dyn, frames)
-    ll = jax.jit(model.soft_log_likelihood(ctx, weights))
+@pytest.fixture(scope="module")
+def later_frame():
+    """Three views: frame 0 (the scene's references are made from it) and frame 2."""
+    videos, cams, truth = rendered_views(3, seed=3, views=3)
+    pack = lambda t: jnp.stack([appearance.pack_rgb(jnp.asarray(v[t])) for v in videos])  # noqa: E731
+    return pack(0), pack(2), cams, truth
+
+
+def _factor_at(model, j, frames, truth, t):
+    """Joint j's soft log-likelihood at frame t (the joints above it at their truth)."""
+    current = jnp.asarray(truth[t], jnp.float32)
+    dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
+    weights = model.view_weights(model._factor(j)[1], current)
+    ctx = JointContext(j, current, None, None, dyn, frames, root=j == 0)
+    return ctx, model.soft_log_likelihood(ctx, weights)
+
+
+@pytest.mark.parametrize("j", [0, 1, 2])
+def test_each_joints_factor_gradient_matches_finite_differences(later_frame, j):
+    """`jax.grad` of joint j's soft log-likelihood (the shoulder's template, upper arm and
+    edges; the elbow's limbs, disc, edges and penalty; the wrist's) against central
+    differences (h = 0.25 mm) at 10 points 12 mm from frame 2's truth. The function is
+    piecewise smooth (bilinear sampling bends at pixel edges), so a difference across a bend
+    disagrees. Measured at other points (seed 100): cosine >= 0.9 at 9-10 of 10 points per
+    joint, never below 0.73; |gradient| / |differences| median 0.90-1.0. Bounds: >= 8 of 10
+    at cosine >= 0.9, none below 0.5, the median ratio within [0.7, 1.4] (a term left out
+    of the gradient, a flipped sign or a scaled one fails)."""
+    frames0, frames, cams, truth = later_frame
+    model = _model(Settings(), frames0, cams, truth[0])
+    _, ll = _factor_at(model, j, frames, truth, 2)
+    value, grad = jax.jit(ll), jax.jit(jax.grad(ll))
+    h, eye = 0.25, jnp.eye(3, dtype=jnp.float32)
+    rng = np.random.default_rng(7)
+    cosines, ratios = [], []
+    for _ in range(10):
+        d = rng.normal(size=3)
+        p = jnp.asarray(truth[2, j] + 12.0 * d / np.linalg.norm(d), jnp.float32)
+        g = np.asarray(grad(p), np.float64)
+        fd = np.array([float(value(p + h * e)) - float(value(p - h * e)) for e in eye]) / (2 * h)
+        cosines.append(g @ fd / (np.linalg.norm(g) * np.linalg.norm(fd)))
+        ratios.append(np.linalg.norm(g) / np.linalg.norm(fd))
+    cosines = np.asarray(cosines)
+    assert (cosines >= 0.9).sum() >= 8 and cosines.min() > 0.5, cosines
+    assert 0.7 <= np.median(ratios) <= 1.4, ratios
+
+
+def test_refinement_on_a_later_frame_raises_the_soft_likelihood_and_nears_the_truth(
+    later_frame,
+):
+    """At frame 2 (references from frame 0), from the true wrist displaced by 12 fixed random
+    offsets of 25 mm on its sphere: refinement moves (its soft likelihood strictly higher),
+    stays on the sphere and ends nearer the truth. Measured on other offsets (seeds 111,
+    112): higher in 12 of 12, nearer in 11 of 12, 7.8-8.6 mm nearer on average. Bounds:
+    higher in >= 10, nearer in >= 9, >= 4 mm nearer on average."""
+    frames0, frames, cams, truth = later_frame
+    model = _model(Settings(refine_steps=8, refine_rate=6.0), frames0, cams, truth[0])
+    ctx, ll = _factor_at(model, 2, frames, truth, 2)
+    ll = jax.jit(ll)
     refine = jax.jit(lambda p: model.refine(ctx, p))
     rng = np.random.default_rng(11)
-    bone = float(np.linalg.norm(truth[0, 2] - truth[0, 1]))
-    closer = 0
+    bone = float(np.linalg.norm(truth[0, 2] - truth[0, 1]))  # the model's, from frame 0's pose
+    higher, nearer, gains = 0, 0, []
     for _ in range(12):
         d = rng.normal(size=3)
-        start = truth[0, 2] + 25.0 * d / np.linalg.norm(d)
-        start = truth[0, 1] + bone * (start - truth[0, 1]) / np.linalg.norm(start - truth[0, 1])
+        start = truth[2, 2] + 25.0 * d / np.linalg.norm(d)
+        start = truth[2, 1] + bone * (start - truth[2, 1]) / np.linalg.norm(start - truth[2, 1])
         start = jnp.asarray(start, jnp.float32)
         out, moved = refine(start)
-        assert float(ll(out)) >= float(ll(start))
         assert float(moved) == pytest.approx(float(jnp.linalg.norm(out - start)), abs=1e-4)
-        assert float(jnp.linalg.norm(out - current[1])) == pytest.approx(bone, rel=1e-4)
-        closer += np.linalg.norm(out - truth[0, 2]) < np.linalg.norm(start - truth[0, 2])
-    assert closer >= 9
+        assert float(jnp.linalg.norm(out - truth[2, 1])) == pytest.approx(bone, rel=1e-4)
+        higher += float(ll(out)) > float(ll(start))
+        gain = np.linalg.norm(start - truth[2, 2]) - np.linalg.norm(out - truth[2, 2])
+        nearer += gain > 0
+        gains.append(gain)
+    assert higher >= 10 and nearer >= 9 and np.mean(gains) >= 4.0, (higher, nearer, gains)
 
 
-def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
-    """Every setting at its default but the term table, the seed's: the options' code paths
-    are the same with any table, and the default table's gradients (finite, raising the soft
-    likelihood) are tested above. With the default table this program took
-    77 s to compile, with the seed's 42 s."""
-    videos, cams, truth = rendered_views(6, seed=5, views=2)
-    seq = hjm.Sequence.from_arrays(videos, cams, truth[0], truth=truth)
-    s = Settings(
-        terms=SEED_TERMS,
-        refine_steps=2,
-        layers=2,
-        image_fraction=0.25,
-        view_weighting="none",
-    )
-    first = hjm.track(seq, particles=16, settings=s, seed=0)
+# The options off by default (each measured and kept as an option: docs/settings.md).
+OPTIONS = {
+    "refinement": dict(refine_steps=2),
+    "annealed layers": dict(layers=2),
+    "image-driven proposals": dict(image_fraction=0.25, image_term="forearm"),
+    "views summed": dict(view_weighting="none"),
+}
+
+
+@pytest.fixture(scope="module")
+def two_views():
+    videos, cams, truth = rendered_views(6, seed=5, views=2, scale=0.5)
+    return hjm.Sequence.from_arrays(videos, cams, truth[0], truth=truth)
+
+
+def test_every_option_at_once_runs_with_the_default_table_in_the_scan_without_recompiling(
+    two_views,
+):
+    s = Settings(**{k: v for change in OPTIONS.values() for k, v in change.items()})
+    assert s.likelihood.terms == Settings().likelihood.terms
+    first = hjm.track(two_views, particles=16, settings=s, seed=0)
     assert np.all(np.isfinite(first.joints))
     # Refinement reports how far it moved each estimate (frame 0 is the given pose).
     refined = first.info["refined"]
     assert refined.shape == first.info["ess"].shape and np.all(refined[0] == 0)
     assert np.all(refined >= 0) and refined[1:].max() > 0
     with count_compiles() as n:
-        again = hjm.track(seq, particles=16, settings=s, seed=1)
+        again = hjm.track(two_views, particles=16, settings=s, seed=1)
     assert n[0] == 0
     assert not np.array_equal(first.joints, again.joints)
+
+
+@pytest.mark.parametrize("name", list(OPTIONS))
+def test_each_option_changes_the_track(two_views, name):
+    """Each option alone against the same run without it (the seed's table: a short
+    compilation; the options' code is the same with any table): the option reaches the
+    filter and acts."""
+    base = hjm.track(two_views, particles=16, settings=Settings(terms=SEED_TERMS), seed=0)
+    s = Settings(terms=SEED_TERMS, **OPTIONS[name])
+    changed = hjm.track(two_views, particles=16, settings=s, seed=0)
+    assert np.all(np.isfinite(changed.joints))
+    assert np.abs(changed.joints[1:] - base.joints[1:]).max() > 0.01, name
 
 
 @pytest.mark.parametrize(
@@ -219,6 +285,9 @@ def test_tracking_with_every_new_option_runs_in_the_scan_without_recompiling():
         dict(refine_rate=0.0),
         dict(refine_decay=1.5),
         dict(view_weighting="discrimination"),
+        # drawn where the image looks like a term the table does not have: refused, not
+        # silently off
+        dict(terms=SEED_TERMS, image_fraction=0.25),
     ],
 )
 def test_bad_refinement_settings_are_refused(change):

@@ -26,21 +26,24 @@ def second(scene_sequence):
     return hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
 
 
-# Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2,
-# fixed in advance: (elbow mean, elbow worst, wrist mean, wrist worst). Measured over motions
-# 0-1 and filter seeds 0-5 at the defaults of 2026-12-16 (penalty gate, template drift, the
-# penalties beyond the wrist and the elbow at 0.25, the upper arm's edges): HJM fixed 12.9 /
-# 16.2 / 33.2 / 41.5, naive fixed (N=30) 10.1 / 11.8 / 25.4 / 33.1, HJM tracked 14.3 / 16.3 /
-# 35.6 / 42.4; the do-nothing track 104-106 (elbow), 164-231 (wrist). Bounds: 1.5 times the
-# measured figures, rounded up.
+# Mean 3D error bounds (mm) over the swing motions of seeds 0 and 1 and the filter seeds 0-2:
+# (elbow mean, elbow worst, wrist mean, wrist worst). Measured once (2026-12-17), on what the
+# test does not use: swing motions 2-4 and filter seeds 10-12, 9 tracks each, at the
+# compilation each case runs at here (the exact ones at XLA's defaults): HJM fixed 12.9 /
+# 15.2 / 27.4 / 36.0, HJM tracked 13.6 / 16.3 / 27.0 / 42.5, naive fixed (N=30) 11.7 / 14.9 /
+# 26.2 / 36.8; the do-nothing track 104-115 (elbow), 181-195 (wrist). Bounds: 1.5 times those
+# figures, rounded up, frozen (a worse default fails them; they are not re-measured to pass).
 BOUNDS = {
-    ("hjm", "fixed", 100): (20.0, 25.0, 50.0, 63.0),
-    ("naive", "fixed", 30): (16.0, 18.0, 39.0, 50.0),
-    ("hjm", "tracked", 100): (22.0, 25.0, 54.0, 64.0),
+    ("hjm", "fixed", 100): (20.0, 23.0, 42.0, 54.0),
+    ("naive", "fixed", 30): (18.0, 23.0, 40.0, 56.0),
+    ("hjm", "tracked", 100): (21.0, 25.0, 41.0, 64.0),
 }
+# One end-to-end track per filter runs in the pass at XLA's defaults, the package's own.
+EXACT = {("naive", "fixed", 30), ("hjm", "tracked", 100)}
+CASES = [pytest.param(*key, marks=[pytest.mark.exact] if key in EXACT else []) for key in BOUNDS]
 
 
-@pytest.mark.parametrize("method,root,particles", list(BOUNDS))
+@pytest.mark.parametrize("method,root,particles", CASES)
 def test_accuracy_over_motions_and_seeds(seq, second, method, root, particles):
     errors = []
     for s in (seq, second):
