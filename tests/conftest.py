@@ -42,15 +42,22 @@ def scene_sequence():
     return rendered_sequence()
 
 
+# The modules whose tests take longest (a minute or more each: rendering many sequences,
+# several processes), handed to the workers first so that no worker is left with one of them
+# while the other has finished: the order tests run in, not what they check.
+FIRST = ("test_reliability", "test_own_recording", "test_views", "test_benchmarks")
+
+
 def pytest_collection_modifyitems(config, items):
     """Without XLA's defaults the exact tests are deselected (not skipped): the flags above
-    could change what they compare, and they run in the pass at the package's compilation."""
-    if XLA_DEFAULTS:
-        return
-    exact = [item for item in items if item.get_closest_marker("exact")]
-    if exact:
-        config.hook.pytest_deselected(items=exact)
-        items[:] = [item for item in items if not item.get_closest_marker("exact")]
+    could change what they compare, and they run in the pass at the package's compilation.
+    The longest modules first."""
+    if not XLA_DEFAULTS:
+        exact = [item for item in items if item.get_closest_marker("exact")]
+        if exact:
+            config.hook.pytest_deselected(items=exact)
+            items[:] = [item for item in items if not item.get_closest_marker("exact")]
+    items.sort(key=lambda item: item.module.__name__ not in FIRST)
 
 
 def pytest_report_header(config):

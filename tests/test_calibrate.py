@@ -35,9 +35,30 @@ def filmed(tmp_path_factory):
     return cams, poses, inputs
 
 
+def degrade_boards(inputs, cams, board, poses, rng, hidden=(2, 7, 12)):
+    """The rendered board frames as a poor recording gives them, in place: blurred (a 1 px
+    std Gaussian), noisy (4 grey levels std), JPEG at quality 60 (the PNGs replaced), and
+    in frames `hidden` the board partly out of sight (a grey block over the half of its
+    projection nearer the image's left)."""
+    for folder, cam in zip(inputs, cams, strict=True):
+        for i, (R, t) in enumerate(poses):
+            png = folder / f"{i}.png"
+            img = cv2.imread(str(png)).astype(np.float32)
+            img = cv2.GaussianBlur(img, (0, 0), 1.0) + rng.normal(0.0, 4.0, img.shape)
+            img = np.clip(np.round(img), 0, 255).astype(np.uint8)
+            if i in hidden:
+                uv, _ = project_points(cam, board.corners() @ R.T + t)
+                lo, hi = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int)
+                mid = (lo[0] + hi[0]) // 2
+                img[max(lo[1] - 20, 0) : hi[1] + 20, max(lo[0] - 20, 0) : mid] = 128
+            cv2.imwrite(str(folder / f"{i}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 60])
+            png.unlink()
+
+
 def _first_seen(folder) -> int:
     """The frame whose board is the calibration's world: the first one this input sees."""
-    return min(find_corners(frame_source(folder), BOARD, 10**6))
+    source = frame_source(folder)
+    return min(find_corners(source, BOARD, source.num_frames))
 
 
 def test_the_renderer_puts_corners_where_the_camera_projects_them():
@@ -79,6 +100,29 @@ def test_two_cameras_are_recovered(filmed, tmp_path, capsys):
         np.testing.assert_allclose(c.K, f.K)
         np.testing.assert_allclose(c.R, f.R, atol=1e-12)
     assert "0." in capsys.readouterr().out
+
+
+def test_two_cameras_from_degraded_boards(tmp_path):
+    """A rig the bounds were not measured on (seed 29), its board frames blurred, noisy,
+    JPEG-compressed and in three frames half hidden (`degrade_boards`). Measured on rigs
+    101-104 degraded alike (16 poses): intrinsics at most 6.5 px, rotation 0.45 deg,
+    position 3.5 mm, RMS reprojection 0.28 px, 6-13 frames used. Bounds about twice the
+    worst: 12 px, 0.9 deg, 7 mm, 0.6 px."""
+    rng = np.random.default_rng(29)
+    cams = rig(2, rng)
+    poses = board_poses(BOARD, 16, rng)
+    inputs = write_board_videos(tmp_path / "boards", cams, BOARD, poses, supersample=1)
+    degrade_boards(inputs, cams, BOARD, poses, np.random.default_rng(1029))
+    assert not any(p.suffix == ".png" for p in inputs[0].iterdir())
+    out = tmp_path / "calib"
+    argv = ["calibrate", *map(str, inputs), "--board", "checkerboard:9x6:60", "--out", str(out)]
+    assert main(argv) == 0
+    found = [load_camera(out / f"cam{i}" / "camera.json") for i in range(2)]
+    for e in calibration_errors(cams, found, BOARD, poses[_first_seen(inputs[0])]):
+        assert e["intrinsics_px"] < 12.0 and e["rotation_deg"] < 0.9 and e["position_mm"] < 7.0, e
+    report = json.loads((out / "calibration-report.json").read_text())["cameras"]
+    for r in report:
+        assert 0 < r["reprojection_px"] < 0.6 and r["frames_used"] < 16
 
 
 def test_one_camera(filmed, tmp_path):

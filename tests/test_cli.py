@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import rendered_views
 from test_io import make_folder
 
 import hjm_jax as hjm
@@ -302,11 +303,12 @@ def test_a_failure_mid_run_writes_nothing(tmp_path, capsys, monkeypatch, scene_s
 
 
 @pytest.mark.exact
-def test_two_processes_write_the_same_csv(tmp_path, scene_sequence):
+def test_two_processes_write_the_same_csv(tmp_path):
     """Determinism across processes, not just within one: `hjm track` twice in fresh
-    interpreters (three views, shoulder tracked, every default setting), byte-identical."""
-    frames, cam, truth = scene_sequence
-    seq = make_folder(tmp_path / "seq", frames[:20], cam, truth[:20], kind="cam", views=3)
+    interpreters (three views, each its own camera and video, shoulder tracked, every
+    default setting), byte-identical."""
+    videos, cams, truth = rendered_views(20, seed=4, views=3, scale=0.5)
+    seq = make_folder(tmp_path / "seq", videos, cams, truth, kind="cam")
     cmd = [sys.executable, "-c", "import sys; from hjm_jax.app.cli import main; sys.exit(main())"]
     procs = [
         subprocess.Popen(

@@ -110,6 +110,24 @@ def test_one_view_on_the_rays_and_the_bone_spheres(tmp_path, rig, capsys):
     uv, _ = project_points(cam, flipped)
     uv0, _ = project_points(cam, pose)
     np.testing.assert_allclose(uv, uv0, atol=0.01)
+    # the wrist's other branch: the same elbow, another wrist on its sphere, the same pixels
+    wrist_other = {"near": "far", "far": "near"}[branch[1]]
+    assert main(argv + ["--elbow", branch[0], "--wrist", wrist_other, "--force"]) == 0
+    moved = load_init(seq / "init.json")
+    np.testing.assert_allclose(moved[:2], pose[:2], atol=5e-3)
+    assert np.linalg.norm(moved[2] - pose[2]) > 10.0
+    np.testing.assert_allclose(np.linalg.norm(moved[2] - moved[1]), bones[1], rtol=1e-4)
+    np.testing.assert_allclose(project_points(cam, moved)[0], uv0, atol=0.01)
+    # without either flag both take the meeting nearer the camera
+    assert main([*argv, "--force"]) == 0
+    default = load_init(seq / "init.json")
+    assert main(argv + ["--elbow", "near", "--wrist", "near", "--force"]) == 0
+    np.testing.assert_array_equal(default, load_init(seq / "init.json"))
+    for j in (1, 2):  # each joint at the nearer of its ray's two meetings with its sphere
+        origin = centre(cam)
+        direction = (default[j] - origin) / np.linalg.norm(default[j] - origin)
+        near, far, _ = ray_sphere(origin, direction, default[j - 1], bones[j - 1])
+        assert np.linalg.norm(default[j] - origin) == pytest.approx(near, abs=1e-2) and near < far
     capsys.readouterr()
 
 

@@ -115,12 +115,17 @@ def _init_dict(pose, arm="right"):
 
 
 def make_folder(root, frames, cam, truth, *, kind="frames", views=1):
-    """A SPEC sequence folder of in-memory frames (frames/ images or video.mp4)."""
+    """A SPEC sequence folder of in-memory frames (frames/ images or video.mp4). `frames`
+    and `cam` are one view's, or lists of each view's (then `views` is their count)."""
     root.mkdir(parents=True, exist_ok=True)
     (root / "init.json").write_text(json.dumps(_init_dict(truth[0])))
     write_joint_csv(root / "truth.csv", truth)
+    if isinstance(frames, list):
+        views = len(frames)
     dirs = [root] if views == 1 and kind != "cam" else [root / f"cam{i}" for i in range(views)]
-    for d in dirs:
+    all_frames = frames if isinstance(frames, list) else [frames] * views
+    cams = cam if isinstance(cam, list) else [cam] * views
+    for d, frames, cam in zip(dirs, all_frames, cams, strict=True):
         d.mkdir(exist_ok=True)
         (d / "camera.json").write_text(json.dumps(cam.to_dict()))
         if kind == "video":
@@ -153,8 +158,16 @@ def test_load_frames_folder_video_and_views(tmp_path, short):
     assert b.num_frames == 10
     first = next(b.iter_frames())[0].astype(float)
     assert np.abs(first - frames[0]).mean() < 12  # lossy codec, same picture, RGB order
-    c = hjm.load_sequence(make_folder(tmp_path / "c", frames, cam, truth, kind="cam", views=2))
+    # two views, each its own camera and frames, read back each as its own
+    other = cam._replace(K=np.asarray(cam.K, float) * [[1.1], [1.1], [1.0]])
+    views = [frames, frames[:, ::-1].copy()]
+    c = hjm.load_sequence(make_folder(tmp_path / "c", views, [cam, other], truth, kind="cam"))
     assert c.num_views == 2
+    got = [np.stack([f[v] for f in c.iter_frames()]) for v in range(2)]
+    for v in range(2):
+        np.testing.assert_array_equal(got[v], views[v])
+    np.testing.assert_allclose(c.cameras[1].K, other.K)
+    assert not np.allclose(c.cameras[0].K, c.cameras[1].K)
 
 
 def test_bad_sequence_folders(tmp_path, short):

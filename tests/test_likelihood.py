@@ -171,25 +171,42 @@ def test_a_tracked_joint_without_a_term_is_refused():
     assert all(t.factors for t in no_patch)  # every term still scores some joint
     with pytest.raises(hjm.InputError, match="no term scores the shoulder"):
         hjm.track(seq, particles=5, settings=hjm.Settings(terms=no_patch))
-    # With the shoulder fixed it needs no term of its own.
-    assert hjm.track(seq, particles=5, root="fixed", settings=hjm.Settings(terms=no_patch))
+    # With the shoulder fixed it needs no term of its own, and the arm is tracked.
+    track = hjm.track(seq, particles=5, root="fixed", settings=hjm.Settings(terms=no_patch))
+    assert track.joints.shape == truth.shape and np.all(np.isfinite(track.joints))
+    np.testing.assert_array_equal(track.joints[:, 0], np.broadcast_to(seq.init[0], (3, 3)))
+    assert np.abs(track.joints[1:, 1:] - track.joints[0, 1:]).max() > 0
 
 
 def test_traced_settings_and_view_weights_share_one_program():
-    """Sequences that differ only in traced settings (likelihood scale, lost threshold) and
-    view weights run the same compiled program, and those numbers are honoured."""
+    """Sequences that differ only in traced settings (likelihood scale, lost threshold) or
+    view weights run the same compiled program, and each number, changed alone, is
+    honoured: a sharper likelihood (scale 60 for 20) or a view counted twice concentrates
+    the weights (a lower mean ESS), half a view's weight spreads them (a higher one), a
+    threshold above every similarity flags frames lost that were not."""
     frames, cam, truth = rendered_sequence(10, seed=3)
     seq = hjm.Sequence.from_arrays(frames, cam, truth[0], truth)
     first = hjm.track(seq, particles=20, root="fixed")
-    sharper = hjm.Settings(likelihood_scale=60.0, lost_similarity=0.5)
-    seq.view_weights = np.array([0.5])
+    ess = first.info["ess"][1:].mean()
+    assert not first.info["lost"].any()
     with count_compiles() as n:
-        other = hjm.track(seq, particles=20, root="fixed", settings=sharper)
+        sharp = hjm.Settings(likelihood_scale=60.0)
+        sharper = hjm.track(seq, particles=20, root="fixed", settings=sharp)
+        strict = hjm.Settings(lost_similarity=1.01)  # above any similarity
+        lost = hjm.track(seq, particles=20, root="fixed", settings=strict)
+        weighted = {}
+        for w in (0.5, 2.0):
+            seq.view_weights = np.array([w])
+            weighted[w] = hjm.track(seq, particles=20, root="fixed")
+        seq.view_weights = np.array([1.0])
+        again = hjm.track(seq, particles=20, root="fixed")
     assert n[0] == 0
-    assert not np.array_equal(first.joints, other.joints)
-    seq.view_weights = np.array([1.0])
-    again = hjm.track(seq, particles=20, root="fixed")
     np.testing.assert_array_equal(first.joints, again.joints)
+    for other in (sharper, weighted[0.5], weighted[2.0]):
+        assert not np.array_equal(first.joints, other.joints)
+    assert sharper.info["ess"][1:].mean() < ess and weighted[2.0].info["ess"][1:].mean() < ess
+    assert weighted[0.5].info["ess"][1:].mean() > ess
+    assert lost.info["lost"][1:].all()
 
 
 def test_lost_threshold_is_read_from_the_scene():

@@ -1,5 +1,6 @@
-"""Views weighted by what they see, gradient refinement through the soft histogram, and the
-resample-move MCMC kernel: each against an independent reference or a property it must have."""
+"""Views weighted by what they see, gradients of every joint's factor, refinement through the
+soft histogram, and the options off by default: each against an independent reference (a
+one-view scene, finite differences, the truth) or a property it must have."""
 
 import functools
 
@@ -72,16 +73,36 @@ def test_view_scores_are_each_views_own_scores_weighted(three_views):
         assert reduced[i] == pytest.approx(want, abs=1e-5)
 
 
-def test_fold_with_per_term_weights_matches_broadcast_view_weights():
+def test_fold_against_its_formula_term_by_term():
+    """The fold against a NumPy loop of its formula, log p = -scale (sum_sim w (V_w - s) +
+    sum_pen w s) + sum_dens w s and similarity sum_sim w s / sum_sim w V_w, over the default
+    table (similarity, penalty and density terms), with one weight per view and per term and
+    view."""
     table_terms = Settings().likelihood.terms
+    kinds = {t.kind for t in table_terms}
+    assert kinds == {"similarity", "penalty", "density"}
     rng = np.random.default_rng(0)
-    scores = jnp.asarray(rng.uniform(0, 1, (5, len(table_terms))), jnp.float32)
-    w = jnp.asarray([0.5, 1.5], jnp.float32)
-    a = terms.fold(table_terms, scores, w, jnp.asarray(20.0))
-    per_term = jnp.broadcast_to(w, (len(table_terms), 2))
-    b = terms.fold(table_terms, scores, per_term, jnp.asarray(20.0))
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
+    scores = rng.uniform(0, 1, (5, len(table_terms))).astype(np.float32)
+    for w in (np.array([0.5, 1.5]), rng.uniform(0.2, 2.0, (len(table_terms), 2))):
+        totals = np.broadcast_to(w, (len(table_terms), 2)).sum(-1)
+        want_ll, want_sim = [], []
+        for row in scores.astype(np.float64):
+            cost = density = top = norm = 0.0
+            for i, t in enumerate(table_terms):
+                if t.kind == "similarity":
+                    cost += t.weight * (totals[i] - row[i])
+                    top, norm = top + t.weight * row[i], norm + t.weight * totals[i]
+                elif t.kind == "penalty":
+                    cost += t.weight * row[i]
+                else:
+                    density += t.weight * row[i]
+            want_ll.append(-20.0 * cost + density)
+            want_sim.append(top / norm)
+        ll, sim = terms.fold(
+            table_terms, jnp.asarray(scores), jnp.asarray(w, jnp.float32), jnp.asarray(20.0)
+        )
+        np.testing.assert_allclose(np.asarray(ll), want_ll, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(sim), want_sim, rtol=1e-5)
 
 
 def test_share_views_keeps_each_terms_total_and_one_view_unchanged():

@@ -13,7 +13,7 @@ import pytest
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, regions, seeding, terms
 from hjm_jax.arm.projection import stack
-from hjm_jax.data.calibration import camera_from_dict, project_points
+from hjm_jax.data.calibration import camera_from_dict, project_points, rodrigues
 from hjm_jax.data.opencv import cv2
 from hjm_jax.filters.base import effective_sample_size, tempering_exponent, weighted_mode
 
@@ -280,33 +280,44 @@ def test_edge_score_is_the_contrast_across_the_sides_and_peaks_on_the_outline():
 
 
 def test_region_widths_follow_depth_with_several_views_and_not_with_one():
-    """A limb carried from 3 m to 2 m (a body walking towards the camera) looks 1.5 times as
-    wide: the regions' widths are frame 0's times z0 / z (z the mean depth of the region's
-    joints, computed here in NumPy) with several views at the defaults, never with one view
-    (its depth is its weakest guess); the seed's filter keeps frame 0's."""
-    cam = _bar_camera()
+    """A limb carried 1 m towards the cameras (a body walking towards them) looks wider: the
+    regions' widths are each view's frame-0 width times z0 / z (z the mean depth of the
+    region's joints in that view, computed here in NumPy) with several views at the
+    defaults, never with one view (its depth is its weakest guess); the seed's filter keeps
+    frame 0's. Three distinct cameras (other distances, one turned), each its own widths."""
+    base = _bar_camera()
+    turn = rodrigues(np.array([0.0, 0.4, 0.0]))
+    cams = [
+        base,
+        base._replace(t=np.array([50.0, -20.0, 600.0])),
+        base._replace(R=turn, t=np.array([-900.0, 0.0, 400.0])),
+    ]
     pose0 = np.array([[0.0, -300.0, 3000.0], [0.0, 0.0, 3100.0], [0.0, 300.0, 3200.0]])
     pose = pose0 - [0.0, 0.0, 1000.0]
     terms = (
         S.likelihood.terms[0],
         hjm.settings.TERMS["hand_disc"],
     )  # upper arm (joints 0, 1); wrist
-    w0 = np.array([16.0, 11.0])
+    w0 = np.array([[16.0, 11.0], [12.0, 8.0], [20.0, 14.0]])
 
     def widths(settings, views):
-        cams = stack([cam] * views)
-        depths0 = regions.depths(cams, jnp.asarray(pose0, jnp.float32))
-        geometry = regions.Geometry(jnp.tile(jnp.asarray(w0, jnp.float32), (views, 1)), depths0)
+        stacked = stack(cams[:views])
+        depths0 = regions.depths(stacked, jnp.asarray(pose0, jnp.float32))
+        geometry = regions.Geometry(jnp.asarray(w0[:views], jnp.float32), depths0)
         out = regions.region_widths(
-            settings.regions, terms, cams, jnp.asarray(pose, jnp.float32), geometry
+            settings.regions, terms, stacked, jnp.asarray(pose, jnp.float32), geometry
         )
         return np.asarray(out)
 
-    z0, z = pose0[:, 2], pose[:, 2]
-    followed = np.array([w0[0] * z0[:2].mean() / z[:2].mean(), w0[1] * z0[2] / z[2]])
-    assert followed == pytest.approx([23.805, 16.0], abs=0.001)  # 1.49 and 1.45 times wider
-    np.testing.assert_allclose(widths(S, 3), np.tile(followed, (3, 1)), rtol=1e-5)
-    np.testing.assert_allclose(widths(S, 1), w0[None], rtol=1e-6)
-    np.testing.assert_allclose(widths(hjm.Settings.paper(), 3), np.tile(w0, (3, 1)), rtol=1e-6)
+    followed = []
+    for v, cam in enumerate(cams):
+        z0 = pose0 @ np.asarray(cam.R).T[:, 2] + np.asarray(cam.t)[2]
+        z = pose @ np.asarray(cam.R).T[:, 2] + np.asarray(cam.t)[2]
+        followed.append([w0[v, 0] * z0[:2].mean() / z[:2].mean(), w0[v, 1] * z0[2] / z[2]])
+    followed = np.asarray(followed)
+    assert len({round(r, 3) for r in (followed / w0).ravel()}) == 6  # six different ratios
+    np.testing.assert_allclose(widths(S, 3), followed, rtol=1e-5)
+    np.testing.assert_allclose(widths(S, 1), w0[:1], rtol=1e-6)
+    np.testing.assert_allclose(widths(hjm.Settings.paper(), 3), w0, rtol=1e-6)
     no_views = S.replace(width_with_depth_views=False)
-    np.testing.assert_allclose(widths(no_views, 3), np.tile(w0, (3, 1)), rtol=1e-6)
+    np.testing.assert_allclose(widths(no_views, 3), w0, rtol=1e-6)
