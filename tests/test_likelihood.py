@@ -395,11 +395,35 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
     wrist = current[WRIST][None]
     ctx = JointContext(2, current, None, None, dyn, obs)
     got = float(jax.jit(lambda x: model.score(ctx, x))(wrist)[0][0])
-    which = table.of_factor(WRIST)
-    per = jax.jit(model._view_scores, static_argnums=0)(which, current, obs, dyn)[:, 0]
-    cost = 0.0
-    for k, i in enumerate(which):
+    # Each of the wrist's terms scored here by hand at frame 2's pose, without the model's
+    # scoring: its region's samples, their histogram against the term's frame-0 reference
+    # (region terms), or the elbow's angle past its range in NumPy (the flexion prior).
+    uv2, _ = regions.project_pose(cams, current)
+    cost, names = 0.0, []
+    for i in table.of_factor(WRIST):
         t = table.terms[i]
-        s = float(per[k])
+        names.append(t.name)
+        if t.region == "flexion":
+            p = np.asarray(truth[2], np.float64)
+            u, f = p[1] - p[0], p[2] - p[1]
+            cos = u @ f / np.linalg.norm(u) / np.linalg.norm(f)
+            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            s = np.radians(max(angle - settings.likelihood.max_flexion, 0.0))
+        else:
+            width = model.scene.geometry.widths[0, regions.limb_of(t)]
+            sample = regions.SAMPLERS[t.region]
+            xs, ys, ws = sample(settings.regions, uv2[0, np.asarray(t.joints)], width)
+            h = appearance.region_histograms(
+                obs,
+                regions.view_sizes(cams),
+                jnp.zeros(1, jnp.int32),
+                xs[None],
+                ys[None],
+                ws[None],
+                bins=settings.histogram.bins,
+                interpolation=settings.histogram.interpolation,
+            )
+            s = float(appearance.bhattacharyya(h[0], refs[0, table.reference_of[i]]))
         cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)
+    assert names == ["forearm", "hand_disc", "forearm_beyond", "flexion"]
     assert got == pytest.approx(-settings.likelihood.scale * cost, rel=1e-4, abs=1e-3)

@@ -21,25 +21,32 @@ POSE = np.array([[-200.0, 0.0, 1450.0], [-200.0, 0.0, 1150.0], [50.0, 0.0, 1150.
 
 
 def test_surprise_is_the_running_covariance_of_the_prediction_residuals():
+    """Against a NumPy loop that predicts for itself: with the constant-velocity model the
+    prediction is the last relative velocity (clipped to max_speed, none before the first),
+    and the surprise is the running covariance of what each frame's relative velocity
+    differs from the prediction made the frame before."""
     rng = np.random.default_rng(0)
     est = POSE + np.cumsum(rng.normal(0, 8, (20, 3, 3)), axis=0)
+    est[12] += [[0.0, 0.0, 0.0], [90.0, 0.0, 0.0], [0.0, 0.0, 0.0]]  # one step past max_speed
     state = init_velocity(jnp.asarray(est[0], jnp.float32), 16)
-    want = np.zeros((3, 3, 3))
+    want, predicted = np.zeros((3, 3, 3)), np.zeros((3, 3))
     for t in range(1, 20):
-        mean = np.asarray(state.mean)
         state = update_velocity(
             state,
             jnp.asarray(est[t], jnp.float32),
             ARM_PARENTS,
-            model="ar2",
+            model="constant",
             ridge=0.1,
             max_root=0.98,
             max_speed=80.0,
         )
         v = est[t] - est[t - 1]
         rel = v - np.stack([np.zeros(3), v[0], v[1]])
-        r = rel - mean
+        r = rel - predicted
         want = (1 - SURPRISE_RATE) * want + SURPRISE_RATE * r[:, :, None] * r[:, None, :]
+        norm = np.linalg.norm(rel, axis=-1, keepdims=True)
+        predicted = rel * np.minimum(1.0, 80.0 / norm)
+        np.testing.assert_allclose(np.asarray(state.mean), predicted, rtol=1e-4, atol=1e-3)
         np.testing.assert_allclose(np.asarray(state.surprise), want, rtol=1e-3, atol=1e-2)
 
 
