@@ -354,6 +354,28 @@ def realistic(tmp_path_factory):
     return appearance.pack_rgb(jnp.asarray(frames)), stack(seq.cameras), seq.truth
 
 
+def _similarity_by_hand(model, i, frame, cams, pose):
+    """Term i's region at `pose` (one view, frame 0's limb widths) sampled and histogrammed
+    outside the model's scoring, against the term's frame-0 reference."""
+    settings, t = model.settings, model.table.terms[i]
+    uv, _ = regions.project_pose(cams, pose)
+    width = model.scene.geometry.widths[0, regions.limb_of(t)]
+    sample = regions.SAMPLERS[t.region]
+    xs, ys, ws = sample(settings.regions, uv[0, np.asarray(t.joints)], width)
+    hist = appearance.region_histograms(
+        frame,
+        regions.view_sizes(cams),
+        jnp.zeros(1, jnp.int32),
+        xs[None],
+        ys[None],
+        ws[None],
+        bins=settings.histogram.bins,
+        interpolation=settings.histogram.interpolation,
+    )
+    reference = model.scene.references[0, model.table.reference_of[i]]
+    return float(appearance.bhattacharyya(hist[0], reference))
+
+
 def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic):
     """The gate of a penalty against an image reference is 1 - its score at frame 0's pose
     (clipped to [0, 1]), every other term's 1, and the wrist's log-likelihood is
@@ -364,23 +386,8 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
     model = _model(settings, frames, cams, truth[0])
     table = model.table
     beyond = [t.name for t in table.terms].index("forearm_beyond")
-    refs = model.scene.references
     # The penalty's own score at the given pose, from frame 0's regions.
-    region = regions.SAMPLERS["beyond"]
-    uv, _ = regions.project_pose(cams, pose0)
-    width = model.scene.geometry.widths[0, 1]
-    xs, ys, ws = region(settings.regions, uv[0, np.asarray(table.terms[beyond].joints)], width)
-    hist = appearance.region_histograms(
-        frame0,
-        regions.view_sizes(cams),
-        jnp.zeros(1, jnp.int32),
-        xs[None],
-        ys[None],
-        ws[None],
-        bins=settings.histogram.bins,
-        interpolation=settings.histogram.interpolation,
-    )
-    fired = float(appearance.bhattacharyya(hist[0], refs[0, table.reference_of[beyond]]))
+    fired = _similarity_by_hand(model, beyond, frame0, cams, pose0)
     gates = np.asarray(model.scene.gates)
     want = np.ones_like(gates)
     want[0, beyond] = np.clip(1.0 - fired, 0.0, 1.0)
@@ -398,7 +405,6 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
     # Each of the wrist's terms scored here by hand at frame 2's pose, without the model's
     # scoring: its region's samples, their histogram against the term's frame-0 reference
     # (region terms), or the elbow's angle past its range in NumPy (the flexion prior).
-    uv2, _ = regions.project_pose(cams, current)
     cost, names = 0.0, []
     for i in table.of_factor(WRIST):
         t = table.terms[i]
@@ -410,20 +416,7 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
             angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
             s = np.radians(max(angle - settings.likelihood.max_flexion, 0.0))
         else:
-            width = model.scene.geometry.widths[0, regions.limb_of(t)]
-            sample = regions.SAMPLERS[t.region]
-            xs, ys, ws = sample(settings.regions, uv2[0, np.asarray(t.joints)], width)
-            h = appearance.region_histograms(
-                obs,
-                regions.view_sizes(cams),
-                jnp.zeros(1, jnp.int32),
-                xs[None],
-                ys[None],
-                ws[None],
-                bins=settings.histogram.bins,
-                interpolation=settings.histogram.interpolation,
-            )
-            s = float(appearance.bhattacharyya(h[0], refs[0, table.reference_of[i]]))
+            s = _similarity_by_hand(model, i, obs, cams, current)
         cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)
     assert names == ["forearm", "hand_disc", "forearm_beyond", "flexion"]
     assert got == pytest.approx(-settings.likelihood.scale * cost, rel=1e-4, abs=1e-3)
