@@ -101,14 +101,7 @@ def scale_camera(cam: Camera, scale: float) -> Camera:
 
 def scaled_camera(scale: float = 0.5) -> Camera:
     """The SPEC camera at `scale` times its 640 x 480 resolution."""
-    d = dict(SPEC_CAMERA)
-    f, cx, cy = 1000.0 * scale, 320.0 * scale, 240.0 * scale
-    d.update(
-        width=round(640 * scale),
-        height=round(480 * scale),
-        K=[[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
-    )
-    return camera_from_dict(d)
+    return scale_camera(camera_from_dict(SPEC_CAMERA), scale)
 
 
 def rendered_sequence(num_frames: int = 48, seed: int = 0, fps: float = 30.0, scale: float = 0.5):
@@ -190,3 +183,12 @@ def wait_for_file(path: Path, proc, timeout: float = 300.0) -> None:
                 os.read(fd, 1 << 16)
     finally:
         os.close(fd)
+
+
+def flexion_past_range(pose: np.ndarray, max_flexion: float) -> float:
+    """The flexion prior in NumPy: radians by which the elbow's angle between the upper arm
+    and the forearm of `pose` (3, 3) exceeds `max_flexion` degrees (0 within it)."""
+    u, f = pose[1] - pose[0], pose[2] - pose[1]
+    cos = u @ f / np.linalg.norm(u) / np.linalg.norm(f)
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return float(np.radians(max(angle - max_flexion, 0.0)))

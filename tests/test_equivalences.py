@@ -4,7 +4,7 @@ sizes, and frames decoded from a video file through the reused chunk buffers."""
 
 import numpy as np
 import pytest
-from helpers import rendered_sequence, rendered_views
+from helpers import rendered_sequence, rendered_views, scale_camera
 from test_io import make_folder
 
 import hjm_jax as hjm
@@ -16,9 +16,7 @@ def _half(frames, cam):
     small = np.stack(
         [cv2.resize(f, (f.shape[1] // 2, f.shape[0] // 2), cv2.INTER_AREA) for f in frames]
     )
-    K = np.asarray(cam.K, float).copy()
-    K[:2] *= 0.5
-    return small, cam._replace(K=K, width=cam.width // 2, height=cam.height // 2)
+    return small, scale_camera(cam, 0.5)
 
 
 @pytest.fixture(scope="module")

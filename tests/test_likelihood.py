@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import count_compiles, rendered_sequence
+from helpers import count_compiles, flexion_past_range, rendered_sequence
 
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, references, regions, terms
@@ -410,11 +410,8 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
         t = table.terms[i]
         names.append(t.name)
         if t.region == "flexion":
-            p = np.asarray(truth[2], np.float64)
-            u, f = p[1] - p[0], p[2] - p[1]
-            cos = u @ f / np.linalg.norm(u) / np.linalg.norm(f)
-            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-            s = np.radians(max(angle - settings.likelihood.max_flexion, 0.0))
+            pose = np.asarray(truth[2], np.float64)
+            s = flexion_past_range(pose, settings.likelihood.max_flexion)
         else:
             s = _similarity_by_hand(model, i, obs, cams, current)
         cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)

@@ -151,13 +151,20 @@ def test_visibility_of_a_limb_side_on_end_on_half_out_and_behind():
     assert _visibility([SHOULDER, elbow, elbow + [250.0, 0, 0]], behind)[0] == 0.0
 
 
+def _factor_at(model, j, frames, truth, t):
+    """Joint j's soft log-likelihood at frame t (the joints above it at their truth)."""
+    current = jnp.asarray(truth[t], jnp.float32)
+    dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
+    weights = model.view_weights(model._factor(j)[1], current)
+    ctx = JointContext(j, current, None, None, dyn, frames, root=j == 0)
+    return ctx, model.soft_log_likelihood(ctx, weights)
+
+
 def test_soft_likelihood_gradients_finite_at_borders_degenerate_and_behind(three_views):
     frames, cams, truth = three_views
     model = _model(Settings(), frames, cams, truth[0])
     current = jnp.asarray(truth[0], jnp.float32)
-    dyn = model.init_state(current)
-    weights = model.view_weights(model._factor(2)[1], current)
-    ll = model.soft_log_likelihood(JointContext(2, current, None, None, dyn, frames), weights)
+    _, ll = _factor_at(model, 2, frames, truth, 0)
     grad = jax.jit(jax.grad(ll))
     cam = cams[0]
     centre = -cam.R.T @ cam.t  # camera 0's centre
@@ -183,15 +190,6 @@ def later_frame():
     videos, cams, truth = rendered_views(3, seed=3, views=3)
     pack = lambda t: jnp.stack([appearance.pack_rgb(jnp.asarray(v[t])) for v in videos])  # noqa: E731
     return pack(0), pack(2), cams, truth
-
-
-def _factor_at(model, j, frames, truth, t):
-    """Joint j's soft log-likelihood at frame t (the joints above it at their truth)."""
-    current = jnp.asarray(truth[t], jnp.float32)
-    dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
-    weights = model.view_weights(model._factor(j)[1], current)
-    ctx = JointContext(j, current, None, None, dyn, frames, root=j == 0)
-    return ctx, model.soft_log_likelihood(ctx, weights)
 
 
 @pytest.mark.parametrize("j", [0, 1, 2])

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flexion_past_range
 
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, regions, seeding, terms
@@ -57,10 +58,7 @@ def test_flexion_prior_matches_numpy():
     poses = rng.normal(0, 200, (64, 3, 3))
     got = np.asarray(jax.vmap(lambda p: terms.flexion_prior(S.likelihood, p))(jnp.asarray(poses)))
     for p, g in zip(poses, got, strict=True):
-        u, f = p[1] - p[0], p[2] - p[1]
-        angle = np.degrees(np.arccos(np.clip(u @ f / np.linalg.norm(u) / np.linalg.norm(f), -1, 1)))
-        want = np.radians(max(angle - S.likelihood.max_flexion, 0.0))
-        assert g == pytest.approx(want, abs=2e-3)
+        assert g == pytest.approx(flexion_past_range(p, S.likelihood.max_flexion), abs=2e-3)
     assert np.any(got > 0) and np.any(got == 0)
 
 
