@@ -9,11 +9,19 @@ import numpy as np
 JOINTS = ("shoulder", "elbow", "wrist")
 ARM_PARENTS = (-1, 0, 1)  # the chain shoulder -> elbow -> wrist
 ROOTS = ("tracked", "fixed")
+ARMS = ("right", "left", "both")
 
 
-def joint_names(arm: str = "right") -> tuple[str, str, str]:
-    """`right_shoulder, right_elbow, right_wrist` (or `left_...`)."""
-    return tuple(f"{arm}_{j}" for j in JOINTS)
+def sides(arm: str = "right") -> tuple[str, ...]:
+    """The arms a sequence's `arm` names: ("right",), ("left",) or, for "both", the right
+    arm then the left (the order of init.json's, truth.csv's and the track CSV's joints)."""
+    return ("right", "left") if arm == "both" else (arm,)
+
+
+def joint_names(arm: str = "right") -> tuple[str, ...]:
+    """`right_shoulder, right_elbow, right_wrist` (or `left_...`; for "both" the right
+    arm's three, then the left's)."""
+    return tuple(f"{side}_{j}" for side in sides(arm) for j in JOINTS)
 
 
 class Chain(NamedTuple):
@@ -41,14 +49,20 @@ class Chain(NamedTuple):
         return self.tracked.index(arm_joint) if arm_joint in self.tracked else -1
 
     def names(self, arm: str = "right") -> list[str]:
-        names = joint_names(arm)
-        return [names[a] for a in self.tracked]
+        """The tracked joints' names, each arm's in turn for "both"."""
+        return [f"{side}_{JOINTS[a]}" for side in sides(arm) for a in self.tracked]
+
+    def rows(self, arms: int = 1) -> list[int]:
+        """Where the tracked joints sit in a pose of `arms` arms (3 rows an arm)."""
+        return [3 * a + j for a in range(arms) for j in self.tracked]
 
     def full_pose(self, tracked: np.ndarray, init: np.ndarray) -> np.ndarray:
-        """(..., 3, 3) arm poses from (..., K, 3) tracked joints; untracked ones from `init`."""
+        """(..., 3A, 3) poses of A arms from (..., A*K, 3) tracked joints (each arm's K in
+        turn); untracked ones from `init` (3A, 3)."""
         tracked = np.asarray(tracked)
-        out = np.broadcast_to(np.asarray(init, tracked.dtype), (*tracked.shape[:-2], 3, 3)).copy()
-        out[..., list(self.tracked), :] = tracked
+        init = np.asarray(init, tracked.dtype)
+        out = np.broadcast_to(init, (*tracked.shape[:-2], *init.shape)).copy()
+        out[..., self.rows(init.shape[0] // 3), :] = tracked
         return out
 
 

@@ -147,6 +147,33 @@ def rendered_views(num_frames: int, seed: int, views: int, hide=(), scale: float
     return videos, cams, truth
 
 
+def both_arms_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
+    """(T, 6, 3) both arms: the right arm's swing (`swing_motion` of `seed`) and the left
+    arm's, another swing (of `seed + 1`) mirrored across the body's midline (x = -20 mm, as
+    the renderer places the body around a right shoulder at x = -200)."""
+    right = swing_motion(num_frames, fps, seed)
+    left = swing_motion(num_frames, fps, seed + 1) * np.array([-1.0, 1.0, 1.0])
+    left[..., 0] -= 40.0
+    return np.concatenate([right, left], 1)
+
+
+def rendered_both_arms(num_frames: int = 40, seed: int = 0, scale: float = 0.5):
+    """(frames (T, H, W, 3), camera, truth (T, 6, 3)) of both arms swinging, seen from the
+    front by the SPEC camera at `scale`, rendered by the package's renderer."""
+    from hjm_jax.joints import joint_names
+    from hjm_jax.scenes.render import Look, complete_body, procedural_background, render_view
+
+    rng = np.random.default_rng(seed)
+    truth = both_arms_motion(num_frames, seed=seed)
+    cam = scaled_camera(scale)
+    body = complete_body({n: truth[:, j] for j, n in enumerate(joint_names("both"))})
+    w, h = cam.size
+    frames = render_view(
+        cam, body, background=procedural_background(h, w, rng), look=Look.random(rng), rng=rng
+    )
+    return frames, cam, truth
+
+
 def cover_arm(frames: np.ndarray, cam: Camera, truth: np.ndarray, hide) -> np.ndarray:
     """`frames` with a grey board over the whole arm (and 25 px around) in frames `hide`."""
     from hjm_jax.data.calibration import project_points

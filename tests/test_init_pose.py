@@ -36,13 +36,13 @@ def _folder(root, cams):
     return root
 
 
-def _clicks(path, cams, pose, noise=0.0, rng=None):
+def _clicks(path, cams, pose, noise=0.0, rng=None, names=NAMES):
     data = {}
     for i, c in enumerate(cams):
         uv, _ = project_points(c, pose)
         if noise:
             uv = uv + rng.normal(0.0, noise, uv.shape)
-        data[f"cam{i}"] = {n: uv[j].tolist() for j, n in enumerate(NAMES)}
+        data[f"cam{i}"] = {n: uv[j].tolist() for j, n in enumerate(names)}
     path.write_text(json.dumps(data))
     return path
 
@@ -64,6 +64,24 @@ def test_three_views_triangulate_the_truth(tmp_path, rig, capsys):
     np.testing.assert_allclose(load_init(seq / "init.json"), pose, atol=2e-3)  # 3 decimals
     out = capsys.readouterr().out
     assert out.count("triangulated") == 3 and "cam2: reprojection error 0.00 px" in out
+
+
+def test_both_arms_from_one_clicks_file(tmp_path, rig, capsys):
+    """`--arm both`: each arm solved from its own clicks, six joints in one init.json; a
+    one-arm init of the same clicks refuses the other arm's joints as unknown."""
+    cams, pose = rig
+    left = pose + np.array([380.0, 30.0, 0.0])  # another arm beside it
+    both = np.concatenate([pose, left])
+    seq = _folder(tmp_path / "seq", cams)
+    clicks = _clicks(tmp_path / "clicks.json", cams, both, names=joint_names("both"))
+    assert main(["init", str(seq), "--pixels", str(clicks), "--arm", "both"]) == 0
+    written = json.loads((seq / "init.json").read_text())
+    assert list(written) == list(joint_names("both"))
+    np.testing.assert_allclose(load_init(seq / "init.json", "both"), both, atol=2e-3)
+    out = capsys.readouterr().out
+    assert "left arm: cam2: reprojection error 0.00 px" in out and "right arm: " in out
+    code = main(["init", str(seq), "--pixels", str(clicks), "--force"])
+    assert code == 2 and "unknown joint 'left_shoulder'" in capsys.readouterr().err
 
 
 def test_noisy_clicks_give_errors_the_size_of_the_noise(tmp_path, rig):

@@ -9,6 +9,7 @@ from helpers import SPEC_CAMERA
 
 import hjm_jax as hjm
 from hjm_jax.data.files import natural_key, read_joint_csv, write_joint_csv
+from hjm_jax.joints import joint_names
 
 
 def _write(path, data):
@@ -108,18 +109,17 @@ def test_natural_order():
 
 
 def _init_dict(pose, arm="right"):
-    return {
-        f"{arm}_{j}": list(map(float, p))
-        for j, p in zip(("shoulder", "elbow", "wrist"), pose, strict=True)
-    }
+    """init.json's dict of a (3, 3) pose, or (6, 3) with `arm="both"`."""
+    return {n: list(map(float, p)) for n, p in zip(joint_names(arm), pose, strict=True)}
 
 
-def make_folder(root, frames, cam, truth, *, kind="frames", views=1):
+def make_folder(root, frames, cam, truth, *, kind="frames", views=1, arm="right"):
     """A SPEC sequence folder of in-memory frames (frames/ images or video.mp4). `frames`
-    and `cam` are one view's, or lists of each view's (then `views` is their count)."""
+    and `cam` are one view's, or lists of each view's (then `views` is their count); truth
+    (T, 3, 3), or (T, 6, 3) with `arm="both"`."""
     root.mkdir(parents=True, exist_ok=True)
-    (root / "init.json").write_text(json.dumps(_init_dict(truth[0])))
-    write_joint_csv(root / "truth.csv", truth)
+    (root / "init.json").write_text(json.dumps(_init_dict(truth[0], arm)))
+    write_joint_csv(root / "truth.csv", truth, arm)
     if isinstance(frames, list):
         views = len(frames)
     dirs = [root] if views == 1 and kind != "cam" else [root / f"cam{i}" for i in range(views)]

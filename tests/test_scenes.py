@@ -10,6 +10,7 @@ from helpers import random_camera
 from hjm_jax.app.cli import main
 from hjm_jax.data.calibration import project_points
 from hjm_jax.data.sequence import load_sequence
+from hjm_jax.joints import joint_names
 from hjm_jax.scenes import motions
 from hjm_jax.scenes.render import ViewRenderer
 
@@ -125,6 +126,35 @@ def test_synth_deterministic_and_complete(tmp_path, capsys):
     assert len({round(c["R"][2][0], 3) for c in cams}) == 3  # three different viewing directions
     assert main(["synth", "--list"]) == 0
     assert "walk" in capsys.readouterr().out
+
+
+def test_synth_both_arms_from_a_motion_file(tmp_path, capsys):
+    """`--arm both`: the motion file's two arms are the truth's six joints and init.json's;
+    a motion file lacking the left arm is refused; the one-arm synth of the same file
+    renders the same frames (the arm given is the same body) with the right arm's truth."""
+    m = motions.built_in("wave", 6, 60, seed=1)
+    m["left_elbow"] = m["left_shoulder"] + np.array([30.0, -40.0, -280.0])
+    m["left_wrist"] = (
+        m["left_elbow"] + np.array([20.0, -200.0, -120.0]) * np.linspace(0.5, 1.0, 6)[:, None]
+    )
+    motions.write_motion(tmp_path / "m.csv", m)
+    out = tmp_path / "both"
+    assert main(["synth", str(tmp_path / "m.csv"), "--arm", "both", "--out", str(out)]) == 0
+    seq = load_sequence(out, arm="both")
+    want = np.stack([m[n] for n in joint_names("both")], 1)
+    np.testing.assert_allclose(seq.truth, want, atol=1e-3)  # 4 decimals, then 3
+    np.testing.assert_allclose(seq.init, want[0], atol=1e-3)
+    right = tmp_path / "right"
+    assert main(["synth", str(tmp_path / "m.csv"), "--out", str(right)]) == 0
+    one = load_sequence(right)
+    np.testing.assert_allclose(one.truth, want[:, :3], atol=1e-3)
+    for fa, fb in zip(seq.iter_frames(), one.iter_frames(), strict=True):
+        np.testing.assert_array_equal(fa, fb)
+    del m["left_wrist"]
+    motions.write_motion(tmp_path / "m.csv", m)
+    capsys.readouterr()
+    assert main(["synth", str(tmp_path / "m.csv"), "--arm", "both", "--out", str(out)]) == 2
+    assert "lacks 'left_wrist_x'" in capsys.readouterr().err
 
 
 def test_synth_bad_input(tmp_path, capsys):

@@ -208,22 +208,24 @@ def _track_share(folder, out, share, load, batch_size, resume, progress, opts, r
 def write_summary(out: Path, rows, failed, arm: str) -> None:
     """hjm-batch-summary.csv and .md: per-sequence errors and their unweighted mean."""
     names = joint_names(arm)
+    wrists = names[2::3]  # each arm's wrist, whose error is also given per axis
     header = (
         ["sequence", "frames", "status"]
         + [f"{n}_mean_3d" for n in names]
-        + [f"{names[2]}_mean_{a}" for a in "xyz"]
+        + [f"{w}_mean_{a}" for w in wrists for a in "xyz"]
     )
+    blank = [""] * (len(header) - 3)
     table = []
     errs = []
     for name, frames, ev in rows:
         if ev is None:
-            table.append([name, frames, "ok (no truth)"] + [""] * 6)
+            table.append([name, frames, "ok (no truth)"] + blank)
             continue
-        vals = [ev[n]["mean_3d"] for n in names] + list(ev[names[2]]["mean"])
+        vals = [ev[n]["mean_3d"] for n in names] + [v for w in wrists for v in ev[w]["mean"]]
         errs.append(vals)
         table.append([name, frames, "ok"] + [f"{v:.3f}" for v in vals])
     for name, why in failed:
-        table.append([name, "", f"failed: {why}"] + [""] * 6)
+        table.append([name, "", f"failed: {why}"] + blank)
     mean = np.mean(errs, 0) if errs else None
     if mean is not None:
         table.append([f"mean of {len(errs)}", "", ""] + [f"{v:.3f}" for v in mean])

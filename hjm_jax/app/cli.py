@@ -76,7 +76,12 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
         default="tracked",
         help="track the shoulder, or keep it at its initial position",
     )
-    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument(
+        "--arm",
+        choices=("right", "left", "both"),
+        default="right",
+        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
+    )
     p.add_argument("--seed", type=_whole("--seed", 0), default=0, help="random seed")
     p.add_argument(
         "--config",
@@ -146,7 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a camera file: also the errors in its frame and in pixels",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument(
+        "--arm",
+        choices=("right", "left", "both"),
+        default="right",
+        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
+    )
 
     p = command("synth", "render a motion into a sequence folder with ground truth")
     p.add_argument("motion", nargs="?", metavar="MOTION", help="a built-in name or a motion file")
@@ -163,7 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="an image file; 'photo' (a built-in photograph per view) or 'photo:NAME' "
         "(see --list) (default: procedural clutter)",
     )
-    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument(
+        "--arm",
+        choices=("right", "left", "both"),
+        default="right",
+        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
+    )
     p.add_argument(
         "--distance",
         type=_range_mm,
@@ -295,7 +310,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("body25", "coco", "mediapipe"),
         help="the keypoint order of keypoints/ JSON files (default: from the keypoint count)",
     )
-    p.add_argument("--arm", choices=("right", "left"), default="right", help="the arm's side")
+    p.add_argument(
+        "--arm",
+        choices=("right", "left", "both"),
+        default="right",
+        help="the arm's side, or both arms (init.json then holds six joints)",
+    )
     p.add_argument("--out", metavar="INIT.json", help="where to write (default: SEQ/init.json)")
     p.add_argument("--force", action="store_true", help="replace an existing file")
 

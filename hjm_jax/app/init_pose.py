@@ -18,7 +18,7 @@ from hjm_jax.data.calibration import Camera
 from hjm_jax.data.files import output_file, read_json, write_json
 from hjm_jax.data.geometry import ray, ray_sphere, reproject, triangulate
 from hjm_jax.errors import InputError
-from hjm_jax.joints import joint_names
+from hjm_jax.joints import joint_names, sides
 
 # Winter's anthropometric ratios (Biomechanics and Motor Control of Human Movement, table
 # 4.1): upper arm 0.186 and forearm 0.146 of body height; for a 1700 mm adult.
@@ -41,8 +41,11 @@ def parse_bones(text: str | None, height: float = DEFAULT_HEIGHT) -> tuple[float
     return bones
 
 
-def read_clicks(path: str, names: list[str], cameras: list[Camera], arm: str) -> dict:
-    """{joint: {view index: (u, v)}} from CLICKS.json, checked against the views and images."""
+def read_clicks(
+    path: str, names: list[str], cameras: list[Camera], arm: str, others: tuple[str, ...] = ()
+) -> dict:
+    """{joint: {view index: (u, v)}} of `arm`'s joints from CLICKS.json, checked against the
+    views and images; the joints named in `others` (another arm's) are allowed and left out."""
     data = read_json(path)
     if not isinstance(data, dict) or not data:
         raise InputError(f'{path}: expected an object of views, e.g. {{"cam0": {{...}}}}')
@@ -58,6 +61,8 @@ def read_clicks(path: str, names: list[str], cameras: list[Camera], arm: str) ->
         i = names.index(view)
         w, h = cameras[i].size
         for joint, uv in points.items():
+            if joint in others:
+                continue
             if joint not in joints:
                 raise InputError(
                     f"{path}: {view}: unknown joint {joint!r} (want {', '.join(joints)})"
@@ -217,31 +222,47 @@ def run(args: Any) -> int:
             "--pixels: give a CLICKS.json of the joints' pixel positions, or --from-keypoints"
         )
     seq = Path(args.seq)
-    names, cameras, keypoints = load_cameras(
-        seq, args.arm, args.skeleton, keypoints=args.from_keypoints
-    )
+    arms = sides(args.arm)
+    views = [load_cameras(seq, side, args.skeleton, keypoints=args.from_keypoints) for side in arms]
     given = [Path(args.pixels)] if args.pixels else []
     inputs = [*given, *recording_files(seq)]
     out = output_file(args.out or str(seq / "init.json"), "--out", inputs)
     if out.exists() and not args.force:
         raise InputError(f"--out {out}: exists; give --force to replace it")
+    poses = {}
+    for side, (names, cameras, keypoints) in zip(arms, views, strict=True):
+        label = f"{side} arm: " if len(arms) > 1 else ""
+        pose = _solve_arm(args, side, label, names, cameras, keypoints)
+        names_of_arm = joint_names(side)
+        poses.update({n: [round(float(v), 3) for v in pose[j]] for j, n in enumerate(names_of_arm)})
+    write_json(out, poses)
+    print(f"wrote {out}")
+    return 0
+
+
+def _solve_arm(args: Any, arm: str, label: str, names, cameras, keypoints) -> np.ndarray:
+    """One arm's pose (3, 3) from its clicks or keypoints, its report printed (each line
+    after `label`)."""
     if keypoints is None:
         bones = parse_bones(args.bones, args.height)
-        clicks = read_clicks(args.pixels, names, cameras, args.arm)
+        others = tuple(n for n in joint_names(args.arm) if n not in joint_names(arm))
+        clicks = read_clicks(args.pixels, names, cameras, arm, others)
     else:
-        clicks = keypoint_clicks(keypoints, names, args.arm)
+        clicks = keypoint_clicks(keypoints, names, arm)
         measured = None
         if args.bones is None and sum(k is not None for k in keypoints) >= 2:
             measured = keypoint_bones(keypoints, cameras)
         bones = measured or parse_bones(args.bones, args.height)
         if measured:
-            print(f"bones from the triangulated keypoints: {bones[0]:.0f}, {bones[1]:.0f} mm")
+            print(
+                f"{label}bones from the triangulated keypoints: {bones[0]:.0f}, {bones[1]:.0f} mm"
+            )
     other: dict = {}
     pose = solve_pose(
         clicks,
         cameras,
         names,
-        args.arm,
+        arm,
         bones,
         args.shoulder_distance,
         (args.elbow, args.wrist),
@@ -253,9 +274,8 @@ def run(args: Any) -> int:
         for j in (1, 2):
             d = pose[j] - pose[j - 1]
             pose[j] = pose[j - 1] + bones[j - 1] * d / max(float(np.linalg.norm(d)), 1e-9)
-    errors = reprojection(pose, clicks, cameras, args.arm)
-    joints = joint_names(args.arm)
-    write_json(out, {n: [round(float(v), 3) for v in pose[j]] for j, n in enumerate(joints)})
+    errors = reprojection(pose, clicks, cameras, arm)
+    joints = joint_names(arm)
     for j, n in enumerate(joints):
         how = "triangulated" if len(clicks[n]) >= 2 else f"on the ray of {names[min(clicks[n])]}"
         x, y, z = pose[j]
@@ -264,9 +284,8 @@ def run(args: Any) -> int:
         branch = {"near": "far", "far": "near"}[args.elbow if n == joints[1] else args.wrist]
         print(f"  (--{n.split('_')[-1]} {branch}: [{p[0]:9.1f}, {p[1]:9.1f}, {p[2]:9.1f}] mm)")
     lengths = [np.linalg.norm(pose[1] - pose[0]), np.linalg.norm(pose[2] - pose[1])]
-    print(f"upper arm {lengths[0]:.0f} mm, forearm {lengths[1]:.0f} mm")
+    print(f"{label}upper arm {lengths[0]:.0f} mm, forearm {lengths[1]:.0f} mm")
     for name, e in zip(names, errors, strict=True):
         if e is not None:
-            print(f"{name}: reprojection error {e:.2f} px")
-    print(f"wrote {out}")
-    return 0
+            print(f"{label}{name}: reprojection error {e:.2f} px")
+    return pose

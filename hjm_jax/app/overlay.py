@@ -22,10 +22,12 @@ TRUTH_COLOUR = (40, 255, 80)
 def draw_arm(
     image: np.ndarray, camera: Camera, pose: np.ndarray, colour, thickness: int = 2
 ) -> None:
-    """Draw a (3, 3) pose's two bones and three joints on an RGB image in place."""
+    """Draw a pose's arms ((3, 3), or (6, 3) for both) on an RGB image in place: each arm's
+    two bones and three joints."""
     px, visible = project_points(camera, np.asarray(pose, np.float64))
     pts = [tuple(int(round(v)) for v in p) for p in px]
-    for a, b in ((0, 1), (1, 2)):
+    bones = [(a + s, a + s + 1) for s in range(0, len(pts), 3) for a in (0, 1)]
+    for a, b in bones:
         if visible[a] and visible[b]:
             cv2.line(image, pts[a], pts[b], colour, thickness, cv2.LINE_AA)
     for p, ok in zip(pts, visible, strict=True):
@@ -54,7 +56,8 @@ def overlay_frame(
     out = np.concatenate(tiles, axis=1)
     text = f"frame {t}"
     if truth is not None:
-        text += f"  wrist error {np.linalg.norm(pose[2] - truth[2]):.0f} mm"
+        errors = np.linalg.norm(pose[2::3] - truth[2::3], axis=-1)  # each arm's wrist
+        text += "  wrist error " + " / ".join(f"{e:.0f}" for e in errors) + " mm"
     cv2.putText(out, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(out, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     return out

@@ -22,11 +22,11 @@ def _mean_std(abs_err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
-def _joints(x: Any, what: str) -> np.ndarray:
+def _joints(x: Any, what: str, count: int) -> np.ndarray:
     joints = getattr(x, "joints", x)
     arr = np.asarray(joints, np.float64)
-    if arr.ndim != 3 or arr.shape[1:] != (3, 3):
-        raise InputError(f"{what}: must be (T, 3, 3) joints, got shape {list(arr.shape)}")
+    if arr.ndim != 3 or arr.shape[1:] != (count, 3):
+        raise InputError(f"{what}: must be (T, {count}, 3) joints, got shape {list(arr.shape)}")
     return arr
 
 
@@ -36,10 +36,11 @@ def evaluate(
     """The numbers of `hjm eval`, as a dict shaped like its JSON.
 
     Args:
-        track: a Track (or (T, 3, 3) array) of estimates, mm.
-        truth: (T, 3, 3) ground truth, mm (a Sequence's `truth`).
+        track: a Track (or (T, J, 3) array) of estimates, mm.
+        truth: (T, J, 3) ground truth, mm (a Sequence's `truth`).
         camera: optional view; adds per-axis errors in its frame and the 2D pixel error.
-        arm: joint-name prefix; defaults to the track's arm, else "right".
+        arm: "right", "left" or "both" (J = 6: the right arm's joints, then the left's);
+            defaults to the track's arm, else "right".
 
     Returns:
         {joint: {"mean": [x, y, z], "std": [...], "mean_3d": e}, ...} and, with a camera,
@@ -47,14 +48,14 @@ def evaluate(
     """
     if truth is None:
         raise InputError("truth: this sequence has no ground truth (truth.csv)")
-    est = _joints(track, "track")
-    ref = _joints(truth, "truth")
+    arm = arm or getattr(track, "arm", None) or "right"
+    names = joint_names(arm)
+    est = _joints(track, "track", len(names))
+    ref = _joints(truth, "truth", len(names))
     if est.shape != ref.shape:
         raise InputError(f"track has {est.shape[0]} frames but truth has {ref.shape[0]}")
     if est.shape[0] < 2:
         raise InputError("track: need at least 2 frames to evaluate (frame 0 is the given pose)")
-    arm = arm or getattr(track, "arm", None) or "right"
-    names = joint_names(arm)
     est, ref = est[1:], ref[1:]
     out: dict[str, Any] = {}
     err = np.abs(est - ref)

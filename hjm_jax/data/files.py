@@ -63,7 +63,8 @@ def read_toml(path: str | os.PathLike) -> dict:
 
 
 def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.ndarray:
-    """(3, 3) float64 pose from init.json's dict (or a (3, 3) array), validated."""
+    """(3, 3) float64 pose from init.json's dict (or a (3, 3) array), validated; for
+    `arm="both"` (6, 3), the right arm's joints then the left's. Other keys are ignored."""
     names = joint_names(arm)
     if isinstance(data, dict):
         missing = [n for n in names if n not in data]
@@ -76,13 +77,18 @@ def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.nda
         pose = np.asarray(rows, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError(f"{where}: joint positions must be numbers") from None
-    if pose.shape != (3, 3):
-        raise InputError(f"{where}: need three joints of three coordinates (x, y, z) in mm")
+    if pose.shape != (len(names), 3):
+        count = {3: "three", 6: "six"}[len(names)]
+        raise InputError(f"{where}: need {count} joints of three coordinates (x, y, z) in mm")
     if not np.all(np.isfinite(pose)):
         raise InputError(f"{where}: a joint position is not finite")
-    for (a, b), bone in zip(((0, 1), (1, 2)), ("upper arm", "forearm"), strict=True):
-        if np.linalg.norm(pose[a] - pose[b]) < 1.0:
-            raise InputError(f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)")
+    for arm_start in range(0, len(names), 3):
+        for (a, b), bone in zip(((0, 1), (1, 2)), ("upper arm", "forearm"), strict=True):
+            a, b = arm_start + a, arm_start + b
+            if np.linalg.norm(pose[a] - pose[b]) < 1.0:
+                raise InputError(
+                    f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)"
+                )
     return pose
 
 
@@ -107,7 +113,8 @@ def read_csv_rows(path: Path) -> tuple[list[str], list[list[str]]]:
 
 
 def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
-    """(T, 3, 3) joints from a track or truth CSV; rows must be frames 0, 1, 2, ..."""
+    """(T, J, 3) joints (J = 3, or 6 for `arm="both"`) from a track or truth CSV; rows must
+    be frames 0, 1, 2, ..."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found")
@@ -117,7 +124,7 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
     if missing:
         raise InputError(f"{path}: header lacks column {missing[0]!r}")
     cols = [header.index(h) for h in want]
-    out = np.empty((len(rows) - 1, 10))
+    out = np.empty((len(rows) - 1, len(want)))
     for i, row in enumerate(rows[1:]):
         line = i + 2
         if len(row) < len(header):
@@ -137,7 +144,7 @@ def read_joint_csv(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
             )
     if out.shape[0] == 0:
         raise InputError(f"{path}: no frames")
-    return out[:, 1:].reshape(-1, 3, 3)
+    return out[:, 1:].reshape(len(out), -1, 3)
 
 
 def check_output_folder(out: Path, flag: str = "--out") -> None:
@@ -218,8 +225,11 @@ def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
 
 
 def write_joint_csv(path: str | os.PathLike, joints: np.ndarray, arm: str = "right") -> None:
-    """Write (T, 3, 3) joints as SPEC's CSV, atomically."""
-    joints = np.asarray(joints, np.float64).reshape(-1, 9)
+    """Write (T, J, 3) joints (J = 3, or 6 for `arm="both"`) as SPEC's CSV, atomically."""
+    joints = np.asarray(joints, np.float64)
+    if joints.shape[1:] != (len(joint_names(arm)), 3):
+        raise ValueError(f"joints of shape {joints.shape} for arm {arm!r}")
+    joints = joints.reshape(len(joints), -1)
     with atomic_output(path) as f:
         f.write(",".join(csv_header(arm)) + "\n")
         for t, row in enumerate(joints):

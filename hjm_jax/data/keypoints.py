@@ -227,16 +227,17 @@ def _openpose_people(path: Path) -> list[list[float]]:
     return out
 
 
-def from_array(kp, num_frames: int, size: tuple[int, int], where: str) -> np.ndarray:
-    """`Sequence.from_arrays`' keypoints of one view, (T, 3, 3) [u, v, conf] in joint order,
-    -> (T, MAX_PEOPLE, 2, 3, 3)."""
+def from_array(kp, num_frames: int, size: tuple[int, int], where: str, arms: int = 1) -> np.ndarray:
+    """`Sequence.from_arrays`' keypoints of one view, (T, 3 * arms, 3) [u, v, conf] in joint
+    order (with two arms, the sequence's first arm then the other), -> (T, MAX_PEOPLE, 2, 3,
+    3)."""
     try:
         a = np.asarray(kp, np.float64)
     except (TypeError, ValueError):
         raise InputError(f"{where}: keypoints must be numbers") from None
-    if a.shape != (num_frames, 3, 3):
+    if a.shape != (num_frames, 3 * arms, 3):
         raise InputError(
-            f"{where}: keypoints must be (T, 3, 3) [u, v, conf] with T = {num_frames}, "
+            f"{where}: keypoints must be (T, {3 * arms}, 3) [u, v, conf] with T = {num_frames}, "
             f"got shape {list(a.shape)}"
         )
     bad = np.isnan(a).any(-1) | ~(a[..., 2] > 0)
@@ -245,7 +246,7 @@ def from_array(kp, num_frames: int, size: tuple[int, int], where: str) -> np.nda
     out = np.zeros((num_frames, MAX_PEOPLE, 2, 3, 3), np.float32)
     clean = np.where(bad[..., None], 0.0, a)
     clean[..., 2] = np.minimum(clean[..., 2], 1.0)
-    out[:, 0, 0] = clean
+    out[:, 0, :arms] = clean.reshape(num_frames, arms, 3, 3)
     check_in_image(out, size, where)
     return out
 

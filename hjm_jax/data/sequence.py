@@ -20,6 +20,7 @@ from hjm_jax.data.files import load_init, natural_key, pose_from_init, read_join
 from hjm_jax.data.keypoints import MAX_PEOPLE, from_array, view_keypoints
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
+from hjm_jax.joints import ARMS, joint_names, sides
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 VIDEO_NAMES = ("video.mp4", "video.avi", "video.mov", "video.mkv", "video.webm")
@@ -186,7 +187,8 @@ class FolderFrames(FrameSource):
 
 @dataclass
 class Sequence:
-    """Synchronised views of one arm: frames, cameras, initial pose (3, 3) mm, truth or None."""
+    """Synchronised views of an arm (or both arms, `arm="both"`): frames, cameras, initial
+    pose (J, 3) mm (J = 3, or 6: the right arm then the left), truth (T, J, 3) or None."""
 
     views: list[FrameSource]
     cameras: list[Camera]
@@ -202,8 +204,7 @@ class Sequence:
     keypoints: list[np.ndarray | None] | None = None
 
     def __post_init__(self):
-        if self.arm not in ("right", "left"):
-            raise InputError(f"arm: must be 'right' or 'left', got {self.arm!r}")
+        check_arm(self.arm)
         if not self.views:
             raise InputError(f"{self.name}: no views")
         if len(self.cameras) != len(self.views):
@@ -221,9 +222,10 @@ class Sequence:
                 raise InputError(f"{view.name}: frames are {w}x{h} but the camera says {cw}x{ch}")
         if self.truth is not None:
             truth = np.asarray(self.truth, np.float64)
-            if truth.ndim != 3 or truth.shape[1:] != (3, 3):
+            joints = len(joint_names(self.arm))
+            if truth.ndim != 3 or truth.shape[1:] != (joints, 3):
                 raise InputError(
-                    f"{self.name}: truth must be (T, 3, 3), got shape {list(truth.shape)}"
+                    f"{self.name}: truth must be (T, {joints}, 3), got shape {list(truth.shape)}"
                 )
             if truth.shape[0] != counts[0]:
                 raise InputError(
@@ -279,9 +281,11 @@ class Sequence:
         keypoints: Any = None,
     ) -> Sequence:
         """A sequence in memory: frames (T, H, W, 3) uint8 RGB or a list of such per view;
-        cameras a Camera (or camera.json dict) or a list per view; init (3, 3) mm or
-        init.json's dict; truth (T, 3, 3) mm or None; keypoints None, or per view None or
-        (T, 3, 3) [u, v, conf] in joint order (pixels of that view; conf 0: not detected)."""
+        cameras a Camera (or camera.json dict) or a list per view; init (J, 3) mm or
+        init.json's dict; truth (T, J, 3) mm or None; keypoints None, or per view None or
+        (T, J, 3) [u, v, conf] in joint order (pixels of that view; conf 0: not detected);
+        J = 3, or 6 with `arm="both"` (the right arm's joints, then the left's)."""
+        check_arm(arm)
         if isinstance(frames, (list, tuple)):
             views = [ArrayFrames(f, f"{name} view {i}") for i, f in enumerate(frames)]
         else:
@@ -304,7 +308,13 @@ class Sequence:
             kps = [
                 None
                 if kp is None
-                else from_array(kp, views[0].num_frames, cams[i].size, f"{name} keypoints {i}")
+                else from_array(
+                    kp,
+                    views[0].num_frames,
+                    cams[i].size,
+                    f"{name} keypoints {i}",
+                    arms=len(sides(arm)),
+                )
                 for i, kp in enumerate(keypoints)
             ]
         return cls(views, cams, pose, truth, arm, name, keypoints=kps)
@@ -426,6 +436,11 @@ def view_folders(folder: Path) -> list[Path]:
     return cams or [folder]
 
 
+def check_arm(arm: str) -> None:
+    if arm not in ARMS:
+        raise InputError(f"arm: must be 'right', 'left' or 'both', got {arm!r}")
+
+
 def load_cameras(
     path: str | os.PathLike,
     arm: str = "right",
@@ -470,8 +485,7 @@ def load_sequence(
     each view's keypoints where it has them, unless `keypoints` is False (`skeleton`: the
     order of OpenPose-style JSON keypoints, else implied by their count)."""
     folder = Path(path)
-    if arm not in ("right", "left"):
-        raise InputError(f"arm: must be 'right' or 'left', got {arm!r}")
+    check_arm(arm)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
     if not (folder / "init.json").is_file():
@@ -485,7 +499,7 @@ def load_sequence(
     detections = None
     if keypoints:
         detections = [
-            view_keypoints(d, arm, v.num_frames, size, skeleton)
+            view_keypoints(d, sides(arm)[0], v.num_frames, size, skeleton)
             for d, v, size in zip(view_dirs, views, sizes, strict=True)
         ]
     return Sequence(views, cameras, init, truth, arm, folder.name, folder, keypoints=detections)

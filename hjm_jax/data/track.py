@@ -10,7 +10,8 @@ import numpy as np
 
 @dataclass
 class Track:
-    """A tracked arm: joints (T, 3, 3) mm in joint order, per-frame diagnostics in `info`.
+    """A tracked arm: joints (T, J, 3) mm in joint order (J = 3; 6 with `arm="both"`, the
+    right arm's joints, then the left's), per-frame diagnostics in `info`.
 
     `info` holds, per frame and tracked joint (`info["joints"]` names them): `ess`, the
     effective sample size; `log_evidence`; `similarity`, the best particle's mean similarity

@@ -20,7 +20,7 @@ from hjm_jax.data.files import check_output_folder, umask_mode, write_joint_csv
 from hjm_jax.data.keypoints import other_arm, write_keypoints_csv, write_openpose_folder
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
-from hjm_jax.joints import joint_names
+from hjm_jax.joints import joint_names, sides
 from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import (
     Look,
@@ -260,7 +260,8 @@ def synthesise(
     out = Path(out)
     prepare_output_folder(out)
     rng = np.random.default_rng(seed)
-    body = complete_body(points, arm)
+    first = sides(arm)[0]  # "both": the right arm's, the left's as given or placed beside it
+    body = complete_body(points, first)
     truth = np.stack([body[n] for n in joint_names(arm)], 1)
     everything = np.concatenate([v for v in body.values()], 0)
     cameras = place_cameras(everything, views, rng, distance)
@@ -287,7 +288,7 @@ def synthesise(
             write_video(d / "video.mp4", frames, fps)
             (d / "camera.json").write_text(json.dumps(cam.to_dict(), indent=1) + "\n")
             if keypoints is not None:
-                write_keypoints(d, cam, body, arm, keypoints, rng, detector_model)
+                write_keypoints(d, cam, body, first, keypoints, rng, detector_model)
         init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names(arm))}
         (tmp / "init.json").write_text(json.dumps(init, indent=1) + "\n")
         write_joint_csv(tmp / "truth.csv", truth, arm)

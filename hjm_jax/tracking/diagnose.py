@@ -50,6 +50,10 @@ def term_scores(
     the shoulder template is frame 0's (with one view the filter's follows a travelling
     body: `Appearance.template_drift`).
     Returns (term names, {name: (T, terms)})."""
+    if seq.arm == "both":
+        raise InputError(
+            "term_scores: scores one arm; load the sequence with arm 'right' or 'left'"
+        )
     options = resolve(200, "hjm", root, 0, settings, views=seq.num_views)
     settings, chain = options.settings.static(), options.chain
     names = list(poses)

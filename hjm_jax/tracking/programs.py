@@ -8,11 +8,13 @@ weights, the traced settings — is an argument, so such sequences share one com
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 
 from hjm_jax.arm.model import ArmModel, Observation
@@ -33,6 +35,7 @@ class Static(NamedTuple):
     chain: Chain
     num_particles: int  # N per joint (the naive filter uses N^K whole-arm particles)
     keypoints: bool = False  # the sequence has keypoints, used as evidence
+    arms: int = 1  # 1, or 2 for both arms (`arm="both"`: the right arm, then the left)
 
 
 def make_filter(scene: Scene, static: Static) -> Filter:
@@ -60,20 +63,33 @@ def make_filter(scene: Scene, static: Static) -> Filter:
 def start(
     frame0: UInt32[Array, "views height width"],
     cameras: Camera,
-    pose: Float[Array, "3 3"],
+    pose: Float[Array, "joints 3"],
     view_weights: Float[Array, " views"],
     traced: dict[str, Array],
     *,
     static: Static,
 ) -> tuple[Scene, FilterState]:
-    """The scene (references from frame 0 and the given pose) and the initial state."""
+    """The scene (references from frame 0 and the given pose) and the initial state; with
+    two arms (pose (6, 3)) each arm's, stacked on a leading axis."""
+
+    def one(arm_pose):
+        scene = make_scene(
+            static.settings,
+            static.chain,
+            frame0,
+            cameras,
+            arm_pose,
+            view_weights,
+            traced,
+            static.keypoints,
+        )
+        tracked = arm_pose[np.asarray(static.chain.tracked)]
+        return scene, make_filter(scene, static).init(jax.random.PRNGKey(0), tracked)
+
     pose = pose.astype(jnp.float32)
-    scene = make_scene(
-        static.settings, static.chain, frame0, cameras, pose, view_weights, traced, static.keypoints
-    )
-    tracked = pose[np.asarray(static.chain.tracked)]
-    state = make_filter(scene, static).init(jax.random.PRNGKey(0), tracked)
-    return scene, state
+    if static.arms == 1:
+        return one(pose)
+    return lax.map(one, pose.reshape(static.arms, 3, 3))
 
 
 def run_chunk(
@@ -88,9 +104,35 @@ def run_chunk(
     static: Static,
 ) -> tuple[FilterState, tuple[Float[Array, "chunk joints 3"], StepInfo]]:
     """Filter one chunk of packed frames (and their keypoints, None without) in one scan,
-    padded frames masked by `valid`."""
-    step = make_filter(scene, static).step
+    padded frames masked by `valid`. With two arms, `state` and `scene` are stacked per arm
+    and so are the estimates and diagnostics: (chunk, arms, K, 3) and (chunk, arms, K)."""
+    if static.arms == 1:
+        step = make_filter(scene, static).step
+    else:
+        step = partial(step_arms, scenes=scene, static=static)
     return scan_frames(step, key, state, Observation(frames, keypoints), frame_indices, valid)
+
+
+def step_arms(
+    key: PRNGKeyArray, states: FilterState, obs: Observation, *, scenes: Scene, static: Static
+) -> tuple[FilterState, StepInfo]:
+    """One frame of each arm in turn, each filtered on its own from its own scene.
+
+    A `lax.map` over the arms, not a `vmap`: the filter's branches (resampling, recovery)
+    stay branches, and one arm's step is compiled once. The first arm uses the frame's key
+    (so it draws what a run of that arm alone draws), arm a > 0 `fold_in(key, a)`. Each arm
+    reads its own detections as the sequence's arm and the other arm's as the other.
+    """
+    keys = jnp.stack([key] + [jax.random.fold_in(key, a) for a in range(1, static.arms)])
+
+    def one(inputs):
+        arm, arm_key, state, scene = inputs
+        kp = obs.keypoints
+        if kp is not None:  # (views, people, 2 arms, 3, 3): this arm first
+            kp = jnp.where(arm == 0, kp, jnp.flip(kp, axis=-3))
+        return make_filter(scene, static).step(arm_key, state, Observation(obs.frames, kp))
+
+    return lax.map(one, (jnp.arange(static.arms), keys, states, scenes))
 
 
 # The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion

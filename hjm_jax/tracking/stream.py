@@ -23,6 +23,7 @@ from hjm_jax.arm import projection
 from hjm_jax.data import opencv
 from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
+from hjm_jax.joints import sides
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import RunOptions
 
@@ -115,7 +116,12 @@ def drive(
     # Keypoints are evidence where the sequences have them (a batch groups alike ones).
     with_keypoints = any(s.has_keypoints for s in real)
     static = programs.Static(
-        options.settings.static(), options.method, options.chain, options.particles, with_keypoints
+        options.settings.static(),
+        options.method,
+        options.chain,
+        options.particles,
+        with_keypoints,
+        len(sides(lead.arm)),
     )
     traced = options.settings.traced()
     devices = _Sharded() if sharded else _OneDevice()
@@ -210,16 +216,21 @@ def drive(
 
 
 def _track(seq, b, estimates, infos, options: RunOptions, timing) -> Track:
-    """Entry b's Track: the chunks' estimates after the given pose, the info beside them."""
+    """Entry b's Track: the chunks' estimates after the given pose, the info beside them
+    (with both arms, each arm's tracked joints in turn)."""
     t, k = seq.num_frames, len(options.chain.tracked)
+    arms = len(sides(seq.arm))
+    given = np.asarray(seq.init)[options.chain.rows(arms)]
     tracked = np.concatenate(
-        [np.asarray(seq.init)[None, list(options.chain.tracked)]] + [e[b] for e in estimates]
+        [given[None]] + [e[b].reshape(len(e[b]), arms * k, 3) for e in estimates]
     ).astype(np.float64)
     joints = options.chain.full_pose(tracked, seq.init)[:t]
     particles = options.particles if options.method == "hjm" else options.particles**k
 
     def per_frame(name, frame0):
-        rows = [np.full((1, k), frame0)] + [np.asarray(getattr(i, name))[b] for i in infos]
+        rows = [np.full((1, arms * k), frame0)] + [
+            np.asarray(getattr(i, name))[b].reshape(-1, arms * k) for i in infos
+        ]
         return np.concatenate(rows, axis=0)[:t]
 
     info = {
@@ -257,7 +268,7 @@ def run_streams(
 ) -> list[Track]:
     """Track many sequences, `batch_size` at once over all local devices.
 
-    Sequences with the same number of views and padded frame size, with or without
+    Sequences with the same number of views, padded frame size, arms, with or without
     keypoints, are grouped; a group is
     cut into programs of one sequence per local device (padded with masked empty entries),
     and `batch_size` / devices such programs (at most two per CPU core) run at once, each
@@ -267,7 +278,8 @@ def run_streams(
     width = jax.local_device_count()  # sequences per program: one per device
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(seqs):
-        groups.setdefault((s.num_views, s.padded_shape, s.has_keypoints), []).append(i)
+        key = (s.num_views, s.padded_shape, s.has_keypoints, len(sides(s.arm)))
+        groups.setdefault(key, []).append(i)
     jobs = [m[i : i + width] for m in groups.values() for i in range(0, len(m), width)]
     lock, stop = threading.Lock(), threading.Event()
 
