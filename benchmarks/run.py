@@ -101,10 +101,11 @@ USE = {"settings": SETTINGS["paper"]}
 def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
     """(start s, once): the start program's first call (compilation included) timed, and a
     function timing one chunk of `frames` frames from the same initial state each call (the
-    first call compiles)."""
+    first call compiles). A sequence of both arms runs the two-arm program."""
     settings = settings if settings is not None else USE["settings"]
     options = resolve(n, method, root, settings=settings, views=seq.num_views)
-    static = programs.Static(options.settings.static(), method, options.chain, n)
+    arms = 2 if seq.arm == "both" else 1
+    static = programs.Static(options.settings.static(), method, options.chain, n, arms=arms)
     t0 = time.perf_counter()
     scene, state0 = programs.start_jit(
         jnp.asarray(packed[0]),
