@@ -120,8 +120,10 @@ def step_arms(
 
     A `lax.map` over the arms, not a `vmap`: the filter's branches (resampling, recovery)
     stay branches, and one arm's step is compiled once. The first arm uses the frame's key
-    (so it draws what a run of that arm alone draws), arm a > 0 `fold_in(key, a)`. Each arm
-    reads its own detections as the sequence's arm and the other arm's as the other.
+    (the draws of a run of that arm alone, though not its track bit for bit: the map's
+    body compiles apart, and a particle filter amplifies last-bit differences), arm a > 0
+    `fold_in(key, a)`. Each arm reads its own detections as the sequence's arm and the
+    other arm's as the other.
     """
     keys = jnp.stack([key] + [jax.random.fold_in(key, a) for a in range(1, static.arms)])
 
