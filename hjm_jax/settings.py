@@ -94,6 +94,7 @@ class Term(NamedTuple):
             test and the reported similarity) or "penalty" (a similarity that should be low:
             subtracted, e.g. the region beyond a limb's end looking like the limb).
         reference: the term whose frame-0 region is this term's reference ("" for its own).
+        max_views: scored only in sequences of at most this many views (0: any number).
     """
 
     name: str
@@ -103,6 +104,7 @@ class Term(NamedTuple):
     weight: float = 1.0
     kind: str = "similarity"
     reference: str = ""
+    max_views: int = 0
 
 
 # The seed's likelihood: the limb rectangles' colour histograms (upper arm for the elbow,
@@ -155,7 +157,10 @@ TERMS = {
         # where the forearm folds back over the upper arm an elbow placed halfway along the
         # fold scores its limbs and disc as well as the true one, but the sleeve continues
         # beyond it. Gated by frame 0 as the forearm's
-        # (docs/records/2026-12-17-penalty-beyond-the-elbow.md).
+        # (docs/records/2026-12-17-penalty-beyond-the-elbow.md). One view only: where several
+        # views see the fold it holds the elbow back (measured on real motion, three views:
+        # elbow 147 mm with it, 131 without; one view: 32 px with it, 41 without)
+        # (docs/records/2026-12-18-terms-by-view-count.md).
         Term(
             "upper_arm_beyond",
             "beyond",
@@ -164,6 +169,7 @@ TERMS = {
             weight=0.25,
             kind="penalty",
             reference="upper_arm",
+            max_views=1,
         ),
         # Each joint's own 2D detections, where the sequence has keypoints (a log density in
         # every view that has them; `Likelihood.keypoint_*`). Without keypoints they are
@@ -721,4 +727,10 @@ def _check_term(term: Term) -> Term:
         raise InputError(f"{where}: a keypoint term is a density with no reference, and only it")
     if not float(term.weight) >= 0:
         raise InputError(f"{where}: weight must be at least 0")
+    if (
+        isinstance(term.max_views, bool)
+        or not isinstance(term.max_views, int)
+        or term.max_views < 0
+    ):
+        raise InputError(f"{where}: max_views must be a whole number, 0 for any number of views")
     return term._replace(joints=joints, factors=factors, weight=float(term.weight))

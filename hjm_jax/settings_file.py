@@ -137,6 +137,10 @@ def _term(value: Any, where: str) -> Term:
         isinstance(value["weight"], bool) or not isinstance(value["weight"], (int, float))
     ):
         raise InputError(f"{where}: terms: weight must be a number")
+    if "max_views" in value and (
+        isinstance(value["max_views"], bool) or not isinstance(value["max_views"], int)
+    ):
+        raise InputError(f"{where}: terms: max_views must be a whole number")
     return Term(**{**value, "joints": tuple(value["joints"]), "factors": tuple(value["factors"])})
 
 

@@ -19,7 +19,7 @@ from hjm_jax.arm.projection import stack
 from hjm_jax.arm.scene import make_scene
 from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain
-from hjm_jax.settings import ELBOW, SHOULDER, WRIST, Term
+from hjm_jax.settings import ELBOW, SHOULDER, TERMS, WRIST, Term
 
 # A toy term the filters know nothing about: a patch at the elbow, in the elbow's factor.
 ELBOW_PATCH = Term("elbow_patch", "patch", (ELBOW,), factors=(ELBOW,), weight=0.5)
@@ -417,3 +417,20 @@ def test_a_penalty_counts_as_far_as_it_does_not_fire_at_the_given_pose(realistic
         cost += t.weight * ((1.0 - s) if t.kind == "similarity" else gates[0, i] * s)
     assert names == ["forearm", "hand_disc", "forearm_beyond", "flexion"]
     assert got == pytest.approx(-settings.likelihood.scale * cost, rel=1e-4, abs=1e-3)
+
+
+def test_a_term_of_one_view_leaves_the_table_of_several():
+    """`max_views`: the penalty beyond the elbow scores one view's sequences only; with two
+    or three views the table is the rest, in order."""
+    names = lambda views: [  # noqa: E731
+        t.name
+        for t in terms.term_table(
+            hjm.Settings().likelihood.terms, chain("tracked"), views=views
+        ).terms
+    ]
+    assert "upper_arm_beyond" in names(1)
+    for views in (2, 3):
+        assert names(views) == [n for n in names(1) if n != "upper_arm_beyond"]
+    unlimited = hjm.Settings().likelihood.terms + (TERMS["elbow_disc"]._replace(name="x"),)
+    table = terms.term_table(unlimited, chain("tracked"), views=5)
+    assert "x" in [t.name for t in table.terms]

@@ -26,7 +26,11 @@ def test_every_field_round_trips_through_toml(tmp_path):
         estimator="mean",
         likelihood_scale=7.5,
         recovery=Recovery(after=5, growth=2.0),
-        terms=(TERMS["upper_arm"], TERMS["forearm"], TERMS["hand_disc"]._replace(weight=0.25)),
+        terms=(
+            TERMS["upper_arm"],
+            TERMS["forearm"],
+            TERMS["hand_disc"]._replace(weight=0.25, max_views=2),
+        ),
     ).validate()
     loaded = hjm.load_settings(_write(tmp_path, settings_to_toml(changed)))
     assert loaded == changed
@@ -128,6 +132,11 @@ def test_flat_names_in_python_match_the_components():
         ("layers = 0", "settings.search.layers"),
         ('terms = ["upper_arm", "elbo_disc"]', "'elbo_disc'"),
         ('terms = [{name = "x", region = "limb", joints = [1, 2]}]', "'factors'"),
+        (
+            'terms = [{name = "x", region = "limb", joints = [1, 2], factors = [2], '
+            "max_views = 1.5}]",
+            "max_views must be a whole number",
+        ),
         ("[recovery]\nafterr = 3", "recovery.afterr"),
         ("[histogram]\nbins = 0", "settings.histogram.bins"),
         ('[histogram]\nkind = "fuzzy"', "settings.histogram.kind"),

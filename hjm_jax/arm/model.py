@@ -74,7 +74,7 @@ class ArmModel:
         self.scene, self.settings, self.chain = scene, settings, chain
         self.parents = chain.parents
         self.lost_similarity = scene.lost_similarity
-        self.scoring = scoring(settings, chain, keypoints)
+        self.scoring = scoring(settings, chain, keypoints, scene.cameras.R.shape[0])
         self.table = self.scoring.table
         # The table scores keypoints (the sequence has them and their terms weigh).
         self.keypoint_terms = any(t.kind == "density" for t in self.table.terms)

@@ -54,10 +54,10 @@ class Scene(NamedTuple):
     lost_similarity: Float[Array, ""]
 
 
-def scoring(settings: Settings, chain: Chain, keypoints: bool = False) -> Scoring:
-    """How the chain's terms are scored: the settings they read and the active table (with
-    the keypoint terms when the sequence has `keypoints`)."""
-    table = term_table(settings.likelihood.terms, chain, keypoints)
+def scoring(settings: Settings, chain: Chain, keypoints: bool = False, views: int = 1) -> Scoring:
+    """How the chain's terms are scored: the settings they read and the active table of a
+    sequence of `views` views (with the keypoint terms when it has `keypoints`)."""
+    table = term_table(settings.likelihood.terms, chain, keypoints, views)
     return Scoring(settings.regions, settings.histogram, settings.likelihood, table)
 
 
@@ -75,7 +75,7 @@ def make_scene(
     the proposal shape, and the traced settings (the term table's, with its keypoint terms
     when the sequence has `keypoints`)."""
     regions, histogram = settings.regions, settings.histogram
-    score_with = scoring(settings, chain, keypoints)
+    score_with = scoring(settings, chain, keypoints, cameras.R.shape[0])
     table = score_with.table
     bones = jnp.linalg.norm(pose[1:] - pose[:-1], axis=-1)
     if regions.measure_width:

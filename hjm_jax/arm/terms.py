@@ -46,10 +46,12 @@ class Table(NamedTuple):
         return tuple(i for i, t in enumerate(self.terms) if arm_joint in t.factors)
 
 
-def term_table(terms: tuple[Term, ...], chain: Chain, keypoints: bool = False) -> Table:
+def term_table(
+    terms: tuple[Term, ...], chain: Chain, keypoints: bool = False, views: int = 1
+) -> Table:
     """The terms that enter some tracked joint's factor (a term of a fixed shoulder only
     scores a constant and is left out), with their references; keypoint terms only when
-    the sequence has `keypoints`."""
+    the sequence has `keypoints`, and only the terms whose `max_views` admits `views`."""
     by_name = {t.name: t for t in terms}
     terms = tuple(
         t
@@ -57,6 +59,7 @@ def term_table(terms: tuple[Term, ...], chain: Chain, keypoints: bool = False) -
         if set(t.factors) & set(chain.tracked)
         and t.weight > 0
         and (keypoints or REGION_KINDS[t.region].compare != "keypoint")
+        and (t.max_views == 0 or views <= t.max_views)
     )
     references: list[Term] = []
     reference_of = []

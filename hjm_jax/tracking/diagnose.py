@@ -25,7 +25,7 @@ from hjm_jax.tracking.options import resolve
 
 @functools.partial(jax.jit, static_argnames=("settings", "chain"))
 def _frame_scores(frame, poses, scene, *, settings, chain):
-    score_with = scoring(settings, chain)
+    score_with = scoring(settings, chain, views=scene.cameras.R.shape[0])
     which = tuple(range(len(score_with.table.terms)))
     evidence = terms.Evidence(
         frame, scene.cameras, scene.references, scene.templates, scene.geometry
@@ -80,5 +80,5 @@ def term_scores(
         )
         out.append(np.asarray(scores))
     scores = np.stack(out, axis=1)
-    table = scoring(settings, chain).table
+    table = scoring(settings, chain, views=seq.num_views).table
     return tuple(t.name for t in table.terms), {n: scores[i] for i, n in enumerate(names)}
