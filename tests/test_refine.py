@@ -45,9 +45,11 @@ def _model(settings, frames, cams, pose, weights=None):
 def test_view_scores_are_each_views_own_scores_weighted(three_views):
     """The per-view scores of three views equal the scores of three one-view scenes; the
     weighted reduction equals the weighted sum (a prior counted once). Regions keep frame
-    0's widths in both, so the scenes differ only in their views."""
+    0's widths in both, and every term in both tables (`max_views` lifted), so the scenes
+    differ only in their views."""
     frames, cams, truth = three_views
-    s = Settings(width_with_depth_views=False)
+    every_term = tuple(t._replace(max_views=0) for t in Settings().likelihood.terms)
+    s = Settings(width_with_depth_views=False, terms=every_term)
     pose = jnp.asarray(truth[1] + np.array([[0, 0, 0], [15, -5, 10], [-20, 10, 5]]), jnp.float32)
     weights = np.array([0.5, 1.0, 2.0])
     model = _model(s, frames, cams, truth[0], weights)
