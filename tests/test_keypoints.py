@@ -496,3 +496,33 @@ def test_init_from_keypoints_triangulates_frame_0_and_measures_the_bones(tmp_pat
         assert np.all(np.linalg.norm(pose - true, axis=1) < 60.0), seed
         bones = np.linalg.norm(np.diff(pose, axis=0), axis=1)
         assert np.all(np.abs(bones - np.linalg.norm(np.diff(true, axis=0), axis=1)) < 50.0)
+
+
+def test_init_from_keypoints_of_both_arms(tmp_path):
+    """`hjm init --from-keypoints --arm both` on two views of simulated keypoints of both
+    arms: each arm solved on its own (the right arm's joints exactly those of `--arm
+    right`), six joints within 110 mm of the truth and bones within 95 mm, in at least 3 of
+    seeds 0-3 (measured on seeds 10-15: 5 of 6 solved, joints 18-75 mm, bones 2-62 mm off;
+    the sixth refused in one line, a wrist seen in one view whose ray misses its sphere)."""
+    from hjm_jax.app.cli import main
+
+    good = 0
+    for seed in range(4):
+        seq = tmp_path / f"s{seed}"
+        argv = ["--views", "2", "--frames", "40", "--seed", str(seed), "--keypoints", "csv"]
+        assert main(["synth", "reach", *argv, "--arm", "both", "--out", str(seq)]) == 0
+        truth = json.loads((seq / "init.json").read_text())
+        if main(["init", str(seq), "--from-keypoints", "--arm", "both", "--force"]) != 0:
+            continue
+        got = json.loads((seq / "init.json").read_text())
+        assert list(got) == list(truth)
+        right = tmp_path / f"right{seed}.json"
+        assert main(["init", str(seq), "--from-keypoints", "--out", str(right)]) == 0
+        assert json.loads(right.read_text()) == {k: got[k] for k in list(got)[:3]}
+        pose = np.array([got[k] for k in truth]).reshape(2, 3, 3)
+        true = np.array([truth[k] for k in truth]).reshape(2, 3, 3)
+        bones = np.linalg.norm(np.diff(pose, axis=1), axis=-1)
+        true_bones = np.linalg.norm(np.diff(true, axis=1), axis=-1)
+        near = np.all(np.linalg.norm(pose - true, axis=-1) < 110.0)
+        good += bool(near and np.all(np.abs(bones - true_bones) < 95.0))
+    assert good >= 3, good
