@@ -14,6 +14,7 @@ from pathlib import Path
 
 from hjm_jax.data.files import output_file
 from hjm_jax.errors import InputError
+from hjm_jax.joints import ARMS
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -60,6 +61,15 @@ def _positive(text: str) -> float:
     return value
 
 
+def _add_arm(p: argparse.ArgumentParser, files: str = "init.json and the CSVs then hold") -> None:
+    p.add_argument(
+        "--arm",
+        choices=ARMS,
+        default="right",
+        help=f"the arm's side, or both arms ({files} six joints)",
+    )
+
+
 def _add_tracking_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--particles", type=_whole("--particles"), default=200, help="N, particles per joint"
@@ -76,12 +86,7 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
         default="tracked",
         help="track the shoulder, or keep it at its initial position",
     )
-    p.add_argument(
-        "--arm",
-        choices=("right", "left", "both"),
-        default="right",
-        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
-    )
+    _add_arm(p)
     p.add_argument("--seed", type=_whole("--seed", 0), default=0, help="random seed")
     p.add_argument(
         "--config",
@@ -151,12 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a camera file: also the errors in its frame and in pixels",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument(
-        "--arm",
-        choices=("right", "left", "both"),
-        default="right",
-        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
-    )
+    _add_arm(p)
 
     p = command("synth", "render a motion into a sequence folder with ground truth")
     p.add_argument("motion", nargs="?", metavar="MOTION", help="a built-in name or a motion file")
@@ -173,12 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="an image file; 'photo' (a built-in photograph per view) or 'photo:NAME' "
         "(see --list) (default: procedural clutter)",
     )
-    p.add_argument(
-        "--arm",
-        choices=("right", "left", "both"),
-        default="right",
-        help="the arm's side, or both arms (init.json and the CSVs then hold six joints)",
-    )
+    _add_arm(p)
     p.add_argument(
         "--distance",
         type=_range_mm,
@@ -310,12 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("body25", "coco", "mediapipe"),
         help="the keypoint order of keypoints/ JSON files (default: from the keypoint count)",
     )
-    p.add_argument(
-        "--arm",
-        choices=("right", "left", "both"),
-        default="right",
-        help="the arm's side, or both arms (init.json then holds six joints)",
-    )
+    _add_arm(p, "init.json then holds")
     p.add_argument("--out", metavar="INIT.json", help="where to write (default: SEQ/init.json)")
     p.add_argument("--force", action="store_true", help="replace an existing file")
 

@@ -28,6 +28,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 AXES = ("x", "y", "z")
+BONES = ((0, "upper arm"), (1, "forearm"))  # each arm's bones, by their parent joint
 
 
 def natural_key(name: str) -> list:
@@ -82,13 +83,10 @@ def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.nda
         raise InputError(f"{where}: need {count} joints of three coordinates (x, y, z) in mm")
     if not np.all(np.isfinite(pose)):
         raise InputError(f"{where}: a joint position is not finite")
-    for arm_start in range(0, len(names), 3):
-        for (a, b), bone in zip(((0, 1), (1, 2)), ("upper arm", "forearm"), strict=True):
-            a, b = arm_start + a, arm_start + b
-            if np.linalg.norm(pose[a] - pose[b]) < 1.0:
-                raise InputError(
-                    f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)"
-                )
+    bones = [(s + j, s + j + 1, bone) for s in range(0, len(names), 3) for j, bone in BONES]
+    for a, b, bone in bones:
+        if np.linalg.norm(pose[a] - pose[b]) < 1.0:
+            raise InputError(f"{where}: {names[a]} and {names[b]} coincide (zero {bone} length)")
     return pose
 
 
