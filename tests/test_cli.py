@@ -139,6 +139,7 @@ def test_version(capsys):
         (["--method", "kalman"], "--method"),
         (["--method", "naive"], "try --root fixed"),
         (["--particles", "1000000000"], "GiB"),
+        (["--smooth", "--method", "naive", "--root", "fixed", "--particles", "8"], "--smooth"),
     ],
 )
 def test_bad_flags(seq_dir, tmp_path, capsys, extra, contains):

@@ -61,6 +61,7 @@ def run_batch(
     group: ProcessGroup = distributed.ONE_PROCESS,
     skeleton: str | None = None,
     keypoints: bool = True,
+    smooth: bool = False,
 ) -> int:
     """Track every sequence under `folder` into `out`; returns the exit status (0 or 2).
 
@@ -69,11 +70,12 @@ def run_batch(
     `out` is already complete (one row per frame) is not tracked again; its summary row is
     read off that file, as every row is, so the summary equals an uninterrupted run's.
     Keypoints beside the views are evidence unless `keypoints` is False (`skeleton`: their
-    order in OpenPose-style JSON).
+    order in OpenPose-style JSON). With `smooth`, every track is smoothed by the backward pass.
     """
-    from hjm_jax.tracking.options import check_options
+    from hjm_jax.tracking.options import check_options, check_smooth
 
     check_options(particles, method, root, seed)
+    check_smooth(smooth, method)
     check_output_folder(out)
     seq_dirs = find_sequences(folder)
     if not seq_dirs:
@@ -84,7 +86,14 @@ def run_batch(
         mine = group.share(list(zip(names, seq_dirs, strict=True)))
         rows: list = []
         failed: list[tuple[str, str]] = []
-        opts = dict(particles=particles, method=method, root=root, seed=seed, settings=settings)
+        opts = dict(
+            particles=particles,
+            method=method,
+            root=root,
+            seed=seed,
+            settings=settings,
+            smooth=smooth,
+        )
         try:
             load = partial(load_sequence, arm=arm, skeleton=skeleton, keypoints=keypoints)
             _track_share(folder, out, mine, load, batch_size, resume, progress, opts, rows, failed)

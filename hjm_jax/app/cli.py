@@ -103,6 +103,12 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="ignore keypoint files beside the views: track from the images alone",
     )
+    p.add_argument(
+        "--smooth",
+        action="store_true",
+        help="after the forward pass, a backward pass over its particles: each frame's "
+        "estimate uses the frames after it too (the HJM filter only)",
+    )
 
 
 class _Help(argparse.HelpFormatter):
@@ -362,7 +368,7 @@ def _settings(args):
 
 def cmd_track(args) -> int:
     from hjm_jax.data.sequence import load_sequence
-    from hjm_jax.tracking.options import check_options, resolve
+    from hjm_jax.tracking.options import check_options, check_smooth, resolve
 
     seq_dir = Path(args.seq)
     inputs = sequence_inputs(seq_dir)
@@ -373,12 +379,19 @@ def cmd_track(args) -> int:
     info = output_file(args.info, "--info", inputs) if args.info else None
     _distinct({"--out": out, "--overlay": overlay, "--info": info})
     check_options(args.particles, args.method, args.root, args.seed)  # before reading frames
+    check_smooth(args.smooth, args.method)
     settings = _settings(args)
     seq = load_sequence(
         seq_dir, arm=args.arm, skeleton=args.skeleton, keypoints=not args.no_keypoints
     )
     options = resolve(
-        args.particles, args.method, args.root, args.seed, settings, views=seq.num_views
+        args.particles,
+        args.method,
+        args.root,
+        args.seed,
+        settings,
+        views=seq.num_views,
+        smooth=args.smooth,
     )
     if args.dry_run:
         from hjm_jax.app.dry_run import describe
@@ -507,6 +520,7 @@ def cmd_batch(args) -> int:
         group=group,
         skeleton=args.skeleton,
         keypoints=not args.no_keypoints,
+        smooth=args.smooth,
     )
 
 

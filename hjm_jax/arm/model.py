@@ -36,7 +36,7 @@ from hjm_jax.arm.terms import (
     view_scores,
 )
 from hjm_jax.arm.views import share_views, view_visibility
-from hjm_jax.filters.base import JointContext, Scored, weighted_mean, weighted_mode
+from hjm_jax.filters.base import JointContext, Prior, Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
 from hjm_jax.settings import Settings
 
@@ -211,6 +211,31 @@ class ArmModel:
             self.scene.cameras.R[0],
             self.one_view,
         )
+
+    def prior(self, ctx: JointContext, spread) -> Prior:
+        """Joint j's motion model this frame relative to its parent (`predict` and
+        `propose`'s draws before eq. (9)): its relative velocity as the mean, the narrow
+        draw's covariance and, with several views, the wide draw's beside it."""
+        narrow = spread * self.noise_tril(ctx.j, ctx.model_state)
+        mean = self._relative_mean(ctx.model_state, ctx.j)
+        gain = jnp.ones((), narrow.dtype)
+        p = self.settings.proposal
+        if self.one_view or p.wide_fraction <= 0:
+            return Prior(gain, mean, narrow[None], jnp.zeros(1, narrow.dtype))
+        wide = jnp.where(self._arm_joint(ctx.j) == 0, 0.0, p.wide_fraction)
+        trils = jnp.stack([narrow, p.wide_std * jnp.eye(3, dtype=narrow.dtype)])
+        fractions = jnp.stack([1.0 - wide, wide]).astype(narrow.dtype)
+        return Prior(gain, mean, trils, jnp.log(fractions))
+
+    def anchors(self):
+        """A tracked shoulder is free (centre 0); an elbow below a fixed shoulder lies on
+        its sphere about it; every other joint on its bone's sphere about its parent."""
+        centres, radii = [], []
+        for arm_joint, parent in zip(self.chain.tracked, self.parents, strict=True):
+            below_fixed = parent < 0 and arm_joint > 0
+            centres.append(self.scene.shoulder if below_fixed else jnp.zeros(3))
+            radii.append(0.0 if arm_joint == 0 else self.scene.bones[arm_joint - 1])
+        return jnp.stack(centres).astype(jnp.float32), jnp.stack(radii).astype(jnp.float32)
 
     def perturb(self, key: PRNGKeyArray, ctx: JointContext, x, spread):
         """Eq. (8)'s noise, then eq. (9): back onto the bone-length sphere (not the root)."""

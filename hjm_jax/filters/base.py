@@ -61,6 +61,29 @@ class JointContext(NamedTuple):
     root: bool | Bool[Array, ""] = False
 
 
+class Prior(NamedTuple):
+    """The motion model a joint's particles were drawn from in one frame, in the coordinates
+    the backward pass works in: a chain root's own position less its anchor (`ChainModel.
+    anchors`), a child's position less its parent's estimate of the same frame. From d' at
+    the previous frame, d ~ sum_c exp(log_fractions[c]) N(gain d' + mean, L_c L_c^T), with
+    L_c = `trils[c]`; the forward weights are for this prior (a proposal that looks at the
+    image corrects for it)."""
+
+    gain: Float[Array, ""]
+    mean: Float[Array, " dim"]
+    trils: Float[Array, "components dim dim"]
+    log_fractions: Float[Array, " components"]
+
+
+class Cloud(NamedTuple):
+    """One frame's weighted particles of every joint and the priors they were drawn from:
+    what the backward pass (`hjm_jax.filters.smoother`) reads, kept when it is asked for."""
+
+    particles: Float[Array, "joints particles dim"]
+    log_weights: Float[Array, "joints particles"]
+    prior: Prior  # each field with a leading joints axis
+
+
 class ChainModel(Protocol):
     """Dynamics and likelihood of a chain of K tracked joints (D-dimensional states).
 
@@ -106,6 +129,17 @@ class ChainModel(Protocol):
     def refine(self, ctx: JointContext, estimate) -> tuple[Array, Float[Array, ""]]:
         """A kernel after the estimate that sees the frame: the refined estimate and how far
         it moved (the estimate and 0 when off)."""
+
+    # For the backward pass only (`hjm_jax.filters.smoother`); a model without them is
+    # filtered forward only.
+
+    def prior(self, ctx: JointContext, spread) -> Prior:
+        """Joint j's motion model this frame, its noise scaled by `spread` (`Prior`)."""
+
+    def anchors(self) -> tuple[Float[Array, "joints dim"], Float[Array, " joints"]]:
+        """(centres, radii): a chain root's coordinates are its position less its centre;
+        a joint of radius r > 0 lies on the sphere of radius r about its parent (a root:
+        about its centre), and its smoothed estimate is put back onto it."""
 
 
 class FilterState(NamedTuple):
@@ -160,6 +194,7 @@ class StepInfo(NamedTuple):
     similarity: Float[Array, " joints"]
     lost: Bool[Array, " joints"]
     refined: Float[Array, " joints"]
+    cloud: Cloud | None = None  # the filter's particles, when the backward pass needs them
 
 
 class Filter(NamedTuple):

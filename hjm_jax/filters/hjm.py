@@ -11,6 +11,7 @@ from jax import lax
 
 from hjm_jax.filters.base import (
     ChainModel,
+    Cloud,
     Filter,
     FilterState,
     JointContext,
@@ -37,6 +38,7 @@ def make_hjm_filter(
     layers: int = 1,
     layer_shrink: float = 0.5,
     layer_ess: float = 0.5,
+    keep_clouds: bool = False,
 ) -> Filter:
     """Build the HJM filter over `model`'s chain with `num_particles` per joint.
 
@@ -125,7 +127,8 @@ def make_hjm_filter(
         logw, log_ev, ess_j = reweight(base, ll + correction)
         logw = trusted_weights(lost_j, base, logw)
         est, moved = model.refine(ctx, model.estimate(ctx, logw, x))
-        return est, (x, logw, ess_j, log_ev, top_ll, top_sim, lost_j, moved)
+        prior = model.prior(ctx, state.spread[j]) if keep_clouds else None
+        return est, (x, logw, ess_j, log_ev, top_ll, top_sim, lost_j, moved, prior)
 
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
@@ -147,9 +150,14 @@ def make_hjm_filter(
             *(per_joint(()) for _ in range(4)),
             per_joint((), jnp.bool_),
             per_joint(()),
+            None,
         )
+        if keep_clouds:  # the priors' shapes, from the model itself
+            j0 = JointContext(0, state.estimates, None, None, state.model_state, obs, True)
+            shapes = jax.eval_shape(model.prior, j0, state.spread[0])
+            outs = (*outs[:-1], jax.tree.map(lambda a: per_joint(a.shape, a.dtype), shapes))
         current, outs = lax.fori_loop(0, num_joints, body, (state.estimates, outs))
-        x, logw, ess, log_ev, top_ll, top_sim, lost, moved = outs
+        x, logw, ess, log_ev, top_ll, top_sim, lost, moved, prior = outs
         spread, lost_run = update_spread(state.spread, state.lost_run, lost, recovery)
         new_state = FilterState(
             particles=x,
@@ -166,6 +174,7 @@ def make_hjm_filter(
             similarity=top_sim,
             lost=lost,
             refined=moved,
+            cloud=Cloud(x, logw, prior) if keep_clouds else None,
         )
         return new_state, info
 

@@ -22,6 +22,7 @@ def track(
     *,
     settings: Settings | None = None,
     chunk_size: int = DEFAULT_CHUNK,
+    smooth: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> Track:
     """Track the arm of `seq` from its initial pose.
@@ -34,12 +35,17 @@ def track(
         seed: PRNG seed; the key of frame t is fold_in(PRNGKey(seed), t).
         settings: filter settings (defaults: the seed's values).
         chunk_size: frames per scan; never changes the result, only memory and overhead.
+        smooth: after the forward pass, the backward pass (the HJM filter's): every
+            frame's estimate uses the frames after it too (`hjm_jax.filters.smoother`);
+            `info["smoothed_ess"]` is its effective sample size.
         progress: called with the number of frames done after each chunk.
 
     Returns:
         A Track with `joints` (T, 3, 3) mm and per-frame `info`.
     """
-    options = resolve(particles, method, root, seed, settings, chunk_size, views=seq.num_views)
+    options = resolve(
+        particles, method, root, seed, settings, chunk_size, views=seq.num_views, smooth=smooth
+    )
     return track_with(seq, options, progress)
 
 
@@ -60,6 +66,7 @@ def track_batch(
     settings: Settings | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     batch_size: int = 8,
+    smooth: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> list[Track]:
     """Track many sequences together: `batch_size` at once, over all local devices.
@@ -79,6 +86,14 @@ def track_batch(
     check_positive_whole("--batch-size", batch_size)
     views = max(s.num_views for s in seqs)
     options = resolve(
-        particles, method, root, seed, settings, chunk_size, views=views, at_once=batch_size
+        particles,
+        method,
+        root,
+        seed,
+        settings,
+        chunk_size,
+        views=views,
+        at_once=batch_size,
+        smooth=smooth,
     )
     return stream.run_streams(seqs, options, batch_size, progress)

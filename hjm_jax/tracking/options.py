@@ -24,6 +24,15 @@ def check_positive_whole(name: str, value: Any) -> int:
     return int(value)
 
 
+def check_smooth(smooth: bool, method: str) -> None:
+    """The backward pass runs over the HJM filter's particles only."""
+    if smooth and method != "hjm":
+        raise InputError(
+            "--smooth: the backward pass runs over the HJM filter's particles "
+            f"(--method hjm), not the {method} filter's"
+        )
+
+
 def num_tracked(root: str) -> int:
     return len(chain(root).tracked)
 
@@ -91,6 +100,7 @@ class RunOptions(NamedTuple):
     seed: int
     settings: Settings
     chunk_size: int
+    smooth: bool = False  # the backward pass after the forward one (the HJM filter's)
 
     @property
     def root(self) -> str:
@@ -107,6 +117,7 @@ def resolve(
     *,
     views: int = 1,
     at_once: int = 1,
+    smooth: bool = False,
 ) -> RunOptions:
     """Validate every tracking option once, at the API's edge (no JAX needed); the memory
     of `at_once` sequences of `views` views in flight is checked too."""
@@ -126,4 +137,7 @@ def resolve(
                 f"settings.likelihood.terms: no term scores the {JOINTS[arm_joint]} "
                 f"(tracked with --root {root})"
             )
-    return RunOptions(particles, method, tracked, int(seed), settings, int(chunk_size))
+    check_smooth(smooth, method)
+    return RunOptions(
+        particles, method, tracked, int(seed), settings, int(chunk_size), bool(smooth)
+    )

@@ -8,6 +8,7 @@ weights, the traced settings — is an argument, so such sequences share one com
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -20,7 +21,14 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 from hjm_jax.arm.model import ArmModel, Observation
 from hjm_jax.arm.scene import Scene, make_scene
 from hjm_jax.data.calibration import Camera
-from hjm_jax.filters.base import Filter, FilterState, StepInfo, scan_frames
+from hjm_jax.filters.base import (
+    Filter,
+    FilterState,
+    StepInfo,
+    scan_frames,
+    weighted_mean,
+    weighted_mode,
+)
 from hjm_jax.filters.hjm import make_hjm_filter
 from hjm_jax.filters.naive import make_naive_filter
 from hjm_jax.joints import Chain
@@ -36,6 +44,7 @@ class Static(NamedTuple):
     num_particles: int  # N per joint (the naive filter uses N^K whole-arm particles)
     keypoints: bool = False  # the sequence has keypoints, used as evidence
     arms: int = 1  # 1, or 2 for both arms (`arm="both"`: the right arm, then the left)
+    smooth: bool = False  # keep each frame's particles for the backward pass
 
 
 def make_filter(scene: Scene, static: Static) -> Filter:
@@ -54,6 +63,7 @@ def make_filter(scene: Scene, static: Static) -> Filter:
             layers=s.search.layers,
             layer_shrink=s.search.layer_shrink,
             layer_ess=s.search.layer_ess,
+            keep_clouds=static.smooth,
             **common,
         )
     n = static.num_particles ** len(static.chain.tracked)
@@ -144,3 +154,29 @@ def step_arms(
 START_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 start_jit = jax.jit(start, static_argnames="static", compiler_options=START_COMPILER_OPTIONS)
 run_chunk_jit = jax.jit(run_chunk, static_argnames="static", donate_argnames="state")
+
+
+@functools.cache
+def point_estimator(settings: Settings):
+    """The backward pass's estimate of a joint from its smoothed cloud: the forward
+    estimator's (`Settings.estimator`), one function per setting so its program compiles
+    once."""
+    e = settings.estimator
+    if e.kind == "mode":
+        return partial(weighted_mode, bandwidth=e.bandwidth, steps=e.steps)
+    return weighted_mean
+
+
+def anchors(
+    scene: Scene, static: Static
+) -> tuple[Float[Array, "... joints 3"], Float[Array, "... joints"]]:
+    """The arm model's (centres, radii) for the backward pass (`ArmModel.anchors`), per arm
+    with two."""
+
+    def one(scene):
+        return ArmModel(scene, static.settings, static.chain, static.keypoints).anchors()
+
+    return one(scene) if static.arms == 1 else jax.vmap(one)(scene)
+
+
+anchors_jit = jax.jit(anchors, static_argnames="static")

@@ -23,6 +23,7 @@ from hjm_jax.arm import projection
 from hjm_jax.data import opencv
 from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
+from hjm_jax.filters import smoother
 from hjm_jax.joints import sides
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import RunOptions
@@ -122,6 +123,7 @@ def drive(
         options.particles,
         with_keypoints,
         len(sides(lead.arm)),
+        options.smooth,
     )
     traced = options.settings.traced()
     devices = _Sharded() if sharded else _OneDevice()
@@ -206,24 +208,71 @@ def drive(
         t0 = time.perf_counter()
         collect(pending)
         timing["filter_s"] += time.perf_counter() - t0
+    smoothed = {}
+    if options.smooth:
+        t0 = time.perf_counter()
+        scenes = scene if isinstance(scene, list) else [scene]
+        for b, s in enumerate(seqs):
+            if s is not None:
+                smoothed[b] = _smooth(s, b, estimates, infos, scenes[b], static, options)
+        timing["smooth_s"] = time.perf_counter() - t0
     return [
         _track(
-            s, b, estimates, infos, options, {**timing, "frames": s.num_frames, "batch": len(real)}
+            s,
+            b,
+            estimates,
+            infos,
+            options,
+            {**timing, "frames": s.num_frames, "batch": len(real)},
+            smoothed.get(b),
         )
         for b, s in enumerate(seqs)
         if s is not None
     ]
 
 
-def _track(seq, b, estimates, infos, options: RunOptions, timing) -> Track:
-    """Entry b's Track: the chunks' estimates after the given pose, the info beside them
-    (with both arms, each arm's tracked joints in turn)."""
+def _smooth(seq, b, estimates, infos, scene, static, options: RunOptions):
+    """Entry b's backward pass over the forward pass's particles (frames 1 on): smoothed
+    estimates (T - 1, arms, K, 3) and effective sample sizes (T - 1, arms, K)."""
+    n = seq.num_frames - 1
+    est = np.concatenate([e[b] for e in estimates])[:n].reshape(n, static.arms, -1, 3)
+    clouds = jax.tree.map(
+        lambda *a: np.concatenate([x[b] for x in a])[:n], *[i.cloud for i in infos]
+    )
+    clouds = jax.tree.map(
+        lambda a: a.reshape(n, static.arms, *a.shape[1 + (static.arms > 1) :]), clouds
+    )
+    centres, radii = jax.device_get(programs.anchors_jit(scene, static=static))
+    centres = np.reshape(centres, (static.arms, -1, 3))
+    radii = np.reshape(radii, (static.arms, -1))
+    point = programs.point_estimator(static.settings)
+    out = [
+        smoother.smooth_track(
+            jax.tree.map(lambda a, arm=arm: a[:, arm], clouds),
+            est[:, arm],
+            parents=options.chain.parents,
+            centres=centres[arm],
+            radii=radii[arm],
+            point=point,
+            chunk=options.chunk_size,
+        )
+        for arm in range(static.arms)
+    ]
+    return np.stack([o[0] for o in out], 1), np.stack([o[1] for o in out], 1)
+
+
+def _track(seq, b, estimates, infos, options: RunOptions, timing, smoothed=None) -> Track:
+    """Entry b's Track: the chunks' estimates after the given pose (the backward pass's
+    where `smoothed` holds them), the info beside them (with both arms, each arm's tracked
+    joints in turn)."""
     t, k = seq.num_frames, len(options.chain.tracked)
     arms = len(sides(seq.arm))
     given = np.asarray(seq.init)[options.chain.rows(arms)]
-    tracked = np.concatenate(
-        [given[None]] + [e[b].reshape(len(e[b]), arms * k, 3) for e in estimates]
-    ).astype(np.float64)
+    if smoothed is not None:
+        later = [smoothed[0].reshape(t - 1, arms * k, 3)]
+    else:
+        later = [e[b].reshape(len(e[b]), arms * k, 3) for e in estimates]
+    tracked = np.concatenate([given[None], *later]).astype(np.float64)
     joints = options.chain.full_pose(tracked, seq.init)[:t]
     particles = options.particles if options.method == "hjm" else options.particles**k
 
@@ -241,6 +290,9 @@ def _track(seq, b, estimates, infos, options: RunOptions, timing) -> Track:
         "lost": per_frame("lost", False).astype(bool),
         "refined": per_frame("refined", 0.0),
     }
+    if smoothed is not None:
+        first = np.full((1, arms * k), float(particles))
+        info["smoothed_ess"] = np.concatenate([first, smoothed[1].reshape(t - 1, arms * k)])
     return Track(
         joints,
         info,

@@ -1,0 +1,258 @@
+"""The backward pass: against the Rauch-Tung-Striebel smoother on a linear-Gaussian chain
+(through the HJM filter and the same interface as the arm), the vectorised recursion
+against loops over particles, chunking, and the arm's bone lengths."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_filters import A, ChainToy, Q, T, kalman, simulate_chain
+
+import hjm_jax as hjm
+from hjm_jax.filters.base import Prior, scan_frames, weighted_mean
+from hjm_jax.filters.hjm import make_hjm_filter
+from hjm_jax.filters.smoother import (
+    Later,
+    backward_weights,
+    compose,
+    smooth_track,
+    transition_log_density,
+)
+
+
+class SmoothedToy(ChainToy):
+    """The dependent chain of test_filters with its prior stated for the backward pass."""
+
+    def prior(self, ctx, spread):
+        return Prior(
+            jnp.float32(A),
+            jnp.zeros(3, jnp.float32),
+            (jnp.sqrt(Q) * jnp.eye(3, dtype=jnp.float32))[None],
+            jnp.zeros(1, jnp.float32),
+        )
+
+    def anchors(self):
+        return jnp.zeros((2, 3), jnp.float32), jnp.zeros(2, jnp.float32)
+
+
+def second_moment(log_weights, x):
+    return weighted_mean(log_weights, x * x)
+
+
+def rts(ys):
+    """Kalman filter, then the Rauch-Tung-Striebel smoother, per coordinate (x_0 = 0 known)."""
+    means, variances = kalman(np.zeros(ys.shape[1:]), ys)
+    sm, sv = means.copy(), variances.copy()
+    for t in range(len(ys) - 2, -1, -1):
+        predicted = A * A * variances[t] + Q
+        gain = variances[t] * A / predicted
+        sm[t] = means[t] + gain * (sm[t + 1] - A * means[t])
+        sv[t] = variances[t] + gain * gain * (sv[t + 1] - predicted)
+    return sm, sv
+
+
+def cascade_rts(ys):
+    """The backward pass's answer on the chain: the parent smoothed (RTS), and the child's
+    offset from the parent's forward estimate, observed as y_c less it, smoothed too."""
+    mp, _ = kalman(np.zeros(3), ys[:, 0])
+    sp, vp = rts(ys[:, 0])
+    sd, vd = rts(ys[:, 1] - mp)
+    return (sp, sd), (vp, vd)
+
+
+def forward_runs(model, n, ys, keys):
+    """The HJM filter over `ys` once per key (vmapped): estimates (runs, T, K, 3) and the
+    clouds, frames after the runs' axis."""
+    filt = make_hjm_filter(model, num_particles=n, keep_clouds=True)
+    state = filt.init(keys[0], jnp.zeros((2, 3), jnp.float32))
+    ts = jnp.arange(1, T + 1)
+
+    def one(key):
+        _, (est, info) = scan_frames(
+            filt.step, key, state, jnp.asarray(ys, jnp.float32), ts, jnp.ones(T, bool)
+        )
+        return est, info.cloud
+
+    est, clouds = jax.jit(jax.vmap(one))(keys)
+    return np.asarray(est), jax.tree.map(np.asarray, clouds)
+
+
+def forward(model, n, ys, key):
+    est, clouds = forward_runs(model, n, ys, key[None])
+    return est[0], jax.tree.map(lambda a: a[0], clouds)
+
+
+def test_backward_pass_matches_rts():
+    """Over independent runs, smoothed means and variances (the parent's, and the child's
+    offset from its parent's forward estimate) match the cascade of RTS smoothers within
+    Monte-Carlo error from the runs' own spread, at every frame; the forward pass's do not
+    (so matching is not already true of the filter)."""
+    n, runs = 1000, 16
+    model = SmoothedToy()
+    z_all, gaps = [], []
+    for seed in range(2):
+        _, ys = simulate_chain(seed)
+        (sp, sd), (vp, vd) = cascade_rts(ys)
+        got = {k: [] for k in ("mp", "md", "vp", "vd", "fp")}
+        keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+        ests, all_clouds = forward_runs(model, n, ys, keys)
+        for r in range(runs):
+            est, clouds = ests[r], jax.tree.map(lambda a, r=r: a[r], all_clouds)
+            kw = dict(parents=model.parents, centres=np.zeros((2, 3)), radii=np.zeros(2))
+            mean, _ = smooth_track(clouds, est, point=weighted_mean, **kw)
+            second, _ = smooth_track(clouds, est, point=second_moment, **kw)
+            got["mp"].append(mean[:, 0])
+            # The child (radius 0) sits where the forward pass's coordinates put it: its
+            # parent's forward estimate plus its smoothed offset.
+            offset = mean[:, 1] - est[:, 0]
+            got["md"].append(offset)
+            got["vp"].append(second[:, 0] - mean[:, 0] ** 2)
+            got["vd"].append(second[:, 1] - est[:, 0] - offset**2)
+            got["fp"].append(est[:, 0])
+        got = {k: np.array(v, np.float64) for k, v in got.items()}
+        for key, want in (("mp", sp), ("md", sd), ("vp", vp[:, None]), ("vd", vd[:, None])):
+            se = got[key].std(0, ddof=1) / np.sqrt(runs)
+            z_all.append(((got[key].mean(0) - want) / se).ravel())
+        se = got["fp"].std(0, ddof=1) / np.sqrt(runs)
+        gaps.append(((got["fp"].mean(0) - sp) / se)[:-1].ravel())  # the last frame agrees
+    z = np.concatenate(z_all)
+    # t statistics with 15 degrees of freedom over 360 values, strongly correlated from frame
+    # to frame (a smoothed frame leans on its neighbours): measured max 4.6 and mean square
+    # 1.49 (a finite-N particle smoother's variances run slightly low: mean z -0.5 there);
+    # bounds 6 and 2.
+    assert np.abs(z).max() < 6.0, np.abs(z).max()
+    assert np.mean(z**2) < 2.0, np.mean(z**2)
+    assert np.abs(np.concatenate(gaps)).max() > 10.0  # forward means are far outside
+
+
+def test_backward_weights_against_loops():
+    """The vectorised recursion and mixture density against loops over particle pairs."""
+    rng = np.random.default_rng(0)
+    m, n, dim = 7, 5, 3
+    trils = np.stack([np.tril(rng.normal(size=(dim, dim))) + 3 * np.eye(dim) for _ in range(2)])
+    prior = Prior(
+        np.float32(0.8),
+        rng.normal(size=dim).astype(np.float32),
+        trils.astype(np.float32),
+        np.log([0.7, 0.3]).astype(np.float32),
+    )
+    earlier = rng.normal(size=(m, dim)).astype(np.float32)
+    later = rng.normal(size=(n, dim)).astype(np.float32)
+    logw = np.log(rng.dirichlet(np.ones(m))).astype(np.float32)
+    later_logw = np.log(rng.dirichlet(np.ones(n))).astype(np.float32)
+
+    def density(x, y):  # f(x | y)
+        total = 0.0
+        for c in range(2):
+            cov = trils[c] @ trils[c].T
+            r = x - (0.8 * y + prior.mean)
+            q = r @ np.linalg.solve(cov, r)
+            total += np.exp(prior.log_fractions[c] - 0.5 * q) / np.sqrt(
+                (2 * np.pi) ** dim * np.linalg.det(cov)
+            )
+        return total
+
+    f = np.array([[density(later[k], earlier[i]) for i in range(m)] for k in range(n)])
+    np.testing.assert_allclose(np.exp(transition_log_density(prior, later, earlier)), f, rtol=1e-4)
+    w, wl = np.exp(logw), np.exp(later_logw)
+    want = np.array(
+        [
+            w[i] * sum(wl[k] * f[k, i] / sum(w[q] * f[k, q] for q in range(m)) for k in range(n))
+            for i in range(m)
+        ]
+    )
+    got = backward_weights(logw, earlier, Later(later, later_logw, prior))
+    np.testing.assert_allclose(np.exp(got), want / want.sum(), rtol=1e-4)
+
+
+@pytest.mark.parametrize("chunk", [1, 4, 64])
+def test_chunks_change_nothing(chunk):
+    """The pass over chunks of any length (padding the first) gives the same answer."""
+    model = SmoothedToy()
+    _, ys = simulate_chain(0)
+    est, clouds = forward(model, 64, ys, jax.random.PRNGKey(0))
+    kw = dict(parents=model.parents, centres=np.zeros((2, 3)), radii=np.zeros(2))
+    want = smooth_track(clouds, est, point=weighted_mean, chunk=T, **kw)
+    got = smooth_track(clouds, est, point=weighted_mean, chunk=chunk, **kw)
+    for a, b in zip(want, got, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(want[0][-1], est[-1], atol=1e-3)  # the last frame is its own
+
+
+def test_compose_keeps_bones():
+    """Children go onto their spheres about their parents' smoothed positions, through where
+    the forward pass's coordinates put them."""
+    points = jnp.asarray([[1.0, 2.0, 3.0], [3.0, 0.0, 4.0], [0.0, 0.0, -2.0]])
+    origins = jnp.asarray([[0.0, 0.0, 0.0], [0.0, 2.0, 3.0], [5.0, 0.0, 8.0]])
+    radii = jnp.asarray([0.0, 10.0, 7.0])
+    out = np.asarray(compose(points, origins, (-1, 0, 1), jnp.zeros((3, 3)), radii))
+    np.testing.assert_allclose(out[0], [1, 2, 3])
+    # The elbow: (3, 2, 7) seen from the shoulder (1, 2, 3) is (2, 0, 4), stretched to 10.
+    np.testing.assert_allclose(out[1] - out[0], 10 * np.array([2, 0, 4]) / np.sqrt(20), rtol=1e-6)
+    want = np.array([5.0, 0.0, 6.0]) - out[1]
+    np.testing.assert_allclose(out[2] - out[1], 7 * want / np.linalg.norm(want), rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def arm_tracks(scene_sequence):
+    """A rendered swing tracked forward and smoothed, tracker seeds 0-2 (N = 100)."""
+    frames, cam, truth = scene_sequence
+    seq = hjm.Sequence.from_arrays([frames[:40]], [cam], truth[0], truth=truth[:40])
+    runs = [
+        (hjm.track(seq, particles=100, seed=s), hjm.track(seq, particles=100, seed=s, smooth=True))
+        for s in range(3)
+    ]
+    return seq, runs
+
+
+def test_smoothed_arm_track(arm_tracks):
+    """The smoothed track starts at the given pose, keeps every bone's length, reports its
+    effective sample size per frame, and tracks as the forward one does: each seed's mean
+    error within 5 mm of the forward track's and below 0.4 of holding the first pose's
+    (measured on seeds 0-2: smoothed 0.1 mm below to 2.0 above forward, both 17-20 mm
+    against 99 for holding the first pose: the backward pass does not pay here,
+    docs/records/2026-12-19-backward-pass.md)."""
+    seq, runs = arm_tracks
+    truth = seq.truth
+    bones = np.linalg.norm(np.diff(truth[0], axis=0), axis=-1)
+    err = lambda joints: np.linalg.norm(joints - truth, axis=-1)[1:].mean()  # noqa: E731
+    still = err(np.broadcast_to(truth[:1], truth.shape))
+    for forward, smoothed in runs:
+        j = smoothed.joints
+        np.testing.assert_allclose(j[0], truth[0], atol=1e-3)
+        lengths = np.linalg.norm(np.diff(j, axis=1), axis=-1)
+        np.testing.assert_allclose(lengths, np.broadcast_to(bones, lengths.shape), rtol=1e-4)
+        ess = smoothed.info["smoothed_ess"]
+        assert ess.shape == (len(j), 3) and np.all((ess >= 1 - 1e-3) & (ess <= 100 + 1e-3))
+        assert "smoothed_ess" not in forward.info
+        assert abs(err(smoothed.joints) - err(forward.joints)) < 5.0
+        assert err(smoothed.joints) < 0.4 * still
+
+
+def test_smoothed_chunks(arm_tracks):
+    """How the video is cut into chunks changes neither pass (within float32 rounding)."""
+    seq, runs = arm_tracks
+    other = hjm.track(seq, particles=100, seed=0, smooth=True, chunk_size=16)
+    np.testing.assert_allclose(other.joints, runs[0][1].joints, atol=1e-2)
+
+
+def test_smooth_command_line(tmp_path, scene_sequence, capsys):
+    """`hjm track --smooth` writes the smoothed track and its effective sample sizes, the
+    same as the library's."""
+    from test_io import make_folder
+
+    from hjm_jax.app.cli import main
+    from hjm_jax.data.files import read_joint_csv
+
+    frames, cam, truth = scene_sequence
+    folder = make_folder(tmp_path / "seq", frames[:12], cam, truth[:12])
+    out, info = tmp_path / "t.csv", tmp_path / "info.json"
+    argv = ["track", str(folder), "--out", str(out), "--particles", "50", "--smooth"]
+    assert main([*argv, "--info", str(info)]) == 0
+    seq = hjm.load_sequence(folder)
+    want = hjm.track(seq, particles=50, smooth=True)
+    np.testing.assert_allclose(read_joint_csv(out), want.joints, atol=1e-3)
+    got = json.loads(info.read_text())["smoothed_ess"]
+    np.testing.assert_allclose(got, want.info["smoothed_ess"], rtol=1e-5)
