@@ -32,19 +32,19 @@ from hjm_jax.scenes.synth import synthesise
 ROOT = Path("/tmp/hjm-both-arms")
 
 
-def render(path: Path, views: int, seed: int, frames: int) -> Path:
-    """A realistic both-arm sequence of a motion file (cached by name)."""
-    out = ROOT / f"{path.stem}-s{seed}-v{views}-f{frames}"
+def render(path: Path, views: int, seed: int, frames: int, arm: str = "both") -> Path:
+    """A realistic sequence of a motion file's `arm` (both arms here; cached by name)."""
+    out = ROOT / f"{path.stem}-{arm}-s{seed}-v{views}-f{frames}"
     if (out / "truth.csv").is_file():
         return out
-    points = {k: v[:frames] for k, v in read_motion(path, "both").items()}
+    points = {k: v[:frames] for k, v in read_motion(path, arm).items()}
     synthesise(
         points,
         out,
         views=views,
         seed=2000 + seed,
         background="photo",
-        arm="both",
+        arm=arm,
         distance=(3000.0, 5000.0),
         clothing="plain",
     )

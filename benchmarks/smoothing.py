@@ -5,8 +5,9 @@ recordings.
     python benchmarks/smoothing.py --motions ../shared/motions
     python benchmarks/smoothing.py --motions DIR --views 1 --seeds 0 1 --frames 240
 
-Each motion file's right arm is rendered like `hjm synth --realistic` (a small subject 3-5 m
-away, plain clothing, a photograph behind, cameras with skew and distortion) and tracked at
+Each motion file's right arm is rendered as `benchmarks/both_arms.py` renders both (like
+`hjm synth --realistic`: a small subject 3-5 m away, plain clothing, a photograph behind,
+cameras with skew and distortion) and tracked at
 the defaults forward only and smoothed, per tracker seed. Errors are mean 3D mm and mean px in
 view 0 over frames 1..T-1 per joint, the do-nothing track (frame 0's pose held) beside them.
 Cost: the forward pass's ms/frame (filter_s, compile included on a first call) and the
@@ -22,40 +23,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from both_arms import errors, render
 from run import machine
 
 import hjm_jax as hjm
-from hjm_jax.data.calibration import project_points
-from hjm_jax.scenes.motions import read_motion
-from hjm_jax.scenes.synth import synthesise
-
-ROOT = Path("/tmp/hjm-smoothing")
-
-
-def render(path: Path, views: int, seed: int, frames: int) -> Path:
-    """A realistic right-arm sequence of a motion file (cached by name)."""
-    out = ROOT / f"{path.stem}-s{seed}-v{views}-f{frames}"
-    if (out / "truth.csv").is_file():
-        return out
-    points = {k: v[:frames] for k, v in read_motion(path, "right").items()}
-    synthesise(
-        points,
-        out,
-        views=views,
-        seed=3000 + seed,
-        background="photo",
-        distance=(3000.0, 5000.0),
-        clothing="plain",
-        occluders=seed % 2,
-    )
-    return out
-
-
-def errors(cam, joints, truth) -> tuple[np.ndarray, np.ndarray]:
-    """Per joint mean 3D mm and mean px in `cam` over frames 1.."""
-    mm = np.linalg.norm(joints - truth, axis=-1)[1:].mean(0)
-    px = np.linalg.norm(project_points(cam, joints)[0] - project_points(cam, truth)[0], axis=-1)
-    return mm, px[1:].mean(0)
 
 
 def main(argv=None) -> None:
@@ -74,7 +45,7 @@ def main(argv=None) -> None:
         print("| motion | seed | do nothing | forward | smoothed | fwd / bwd ms/frame |")
         print("|---|---|---|---|---|---|")
         for path in files:
-            seq = hjm.load_sequence(render(path, views, 0, args.frames))
+            seq = hjm.load_sequence(render(path, views, 0, args.frames, arm="right"))
             cam = seq.cameras[0]
             still = np.broadcast_to(seq.truth[:1], seq.truth.shape)
             nothing = errors(cam, still, seq.truth)
