@@ -46,7 +46,8 @@ class RegionKind(NamedTuple):
         compare: how its samples are scored: "histogram" (Bhattacharyya with a reference
             histogram), "template" (sample by sample with frame 0), "edges" (colour contrast
             across a limb's sides: no reference), "prior" (a penalty on the pose itself,
-            no image) or "keypoint" (a robust density of the joint's 2D detection: no image).
+            no image), "keypoint" (a robust density of the joint's 2D detection: no image)
+            or "plate" (sample by sample, how unlike the view's background plate).
         along_limb: drawn along a limb, so a view that sees the limb end-on sees little of it.
     """
 
@@ -65,11 +66,13 @@ REGION_KINDS = {
     "edges": RegionKind(2, "edges", along_limb=True),
     "flexion": RegionKind(3, "prior"),
     "keypoint": RegionKind(1, "keypoint"),
+    "foreground": RegionKind(2, "plate", along_limb=True),
 }
-COMPARES = ("histogram", "template", "edges", "prior", "keypoint")
+COMPARES = ("histogram", "template", "edges", "prior", "keypoint", "plate")
 REGION_JOINTS = {name: kind.arity for name, kind in REGION_KINDS.items()}
 PRIOR_REGIONS = tuple(name for name, kind in REGION_KINDS.items() if kind.compare == "prior")
 KEYPOINT_REGIONS = tuple(n for n, kind in REGION_KINDS.items() if kind.compare == "keypoint")
+PLATE_REGIONS = tuple(n for n, kind in REGION_KINDS.items() if kind.compare == "plate")
 # Arm joints, in SPEC's order: the seed's j0, j1, j2.
 SHOULDER, ELBOW, WRIST = 0, 1, 2
 
@@ -171,6 +174,10 @@ TERMS = {
             reference="upper_arm",
             max_views=1,
         ),
+        # With static cameras, a limb's samples must not look like the view's background
+        # plate (`hjm_jax.data.plates`: the median of frames across the recording).
+        Term("upper_arm_foreground", "foreground", (SHOULDER, ELBOW), factors=(SHOULDER, ELBOW)),
+        Term("forearm_foreground", "foreground", (ELBOW, WRIST), factors=(ELBOW, WRIST)),
         # Each joint's own 2D detections, where the sequence has keypoints (a log density in
         # every view that has them; `Likelihood.keypoint_*`). Without keypoints they are
         # left out of the table.
@@ -372,6 +379,8 @@ class Likelihood(NamedTuple):
             than about sqrt(-2 log(outlier)) stds is an outlier, whatever its distance.
         keypoint_swap: the prior probability that a detection of the other arm is this one
             (detectors swap left and right): the nearer of the two explains a hypothesis.
+        plate_contrast: a "foreground" sample this far from the background plate's colour
+            (a share of the RGB cube's diagonal) counts as wholly unlike it.
     """
 
     terms: tuple[Term, ...] = DEFAULT_TERMS
@@ -383,6 +392,7 @@ class Likelihood(NamedTuple):
     keypoint_std: float = 60.0
     keypoint_outlier: float = 0.01
     keypoint_swap: float = 0.1
+    plate_contrast: float = 0.1
 
 
 class Search(NamedTuple):
@@ -604,6 +614,7 @@ class Settings(_Components):
             ("likelihood", "scale"),
             ("likelihood", "keypoint_std"),
             ("likelihood", "keypoint_outlier"),
+            ("likelihood", "plate_contrast"),
         ]
         for component, name in positive:
             if not getattr(getattr(self, component), name) > 0:

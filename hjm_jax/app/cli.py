@@ -571,6 +571,20 @@ def _use_compilation_cache() -> None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
 
 
+_show_other_warning = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Our own warnings as one line on stderr ("hjm: warning: ..."), others as Python shows
+    them."""
+    from hjm_jax.errors import HJMWarning
+
+    if issubclass(category, HJMWarning):
+        print(f"hjm: warning: {message}", file=sys.stderr)
+    else:
+        _show_other_warning(message, category, filename, lineno, file, line)
+
+
 def main(argv: Seq[str] | None = None) -> int:
     """Run `hjm`; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -586,6 +600,7 @@ def main(argv: Seq[str] | None = None) -> int:
             # terminal (SPEC: one line on bad input); warnings of our own would still show.
             for category in (DeprecationWarning, PendingDeprecationWarning, FutureWarning):
                 warnings.filterwarnings("ignore", category=category)
+            warnings.showwarning = _show_warning
             return COMMANDS[args.command](args)
     except InputError as e:
         print(f"hjm: {str(e).splitlines()[0] if str(e) else 'bad input'}", file=sys.stderr)

@@ -386,7 +386,14 @@ class ArmModel:
             previous = self._arm_pose(state.velocity.previous)
             keypoints = pick_person(scene.cameras, previous, obs.keypoints)
         return Evidence(
-            obs.frames, scene.cameras, state.references, state.templates, scene.geometry, keypoints
+            obs.frames,
+            scene.cameras,
+            state.references,
+            state.templates,
+            scene.geometry,
+            keypoints,
+            scene.plates,
+            scene.plate_ok,
         )
 
     def _terms(self, which) -> tuple:

@@ -138,10 +138,10 @@ SAMPLERS = {
     "disc": disc_region,
     "beyond": beyond_region,
     "template": template_region,
+    "foreground": limb_region,  # the limb's rectangle, compared with the background plate
 }
-assert {k for k, v in REGION_KINDS.items() if v.compare in ("histogram", "template")} == set(
-    SAMPLERS
-)
+sampled = ("histogram", "template", "plate")
+assert {k for k, v in REGION_KINDS.items() if v.compare in sampled} == set(SAMPLERS)
 
 
 @jax.jit

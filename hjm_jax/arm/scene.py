@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, UInt32
+from jaxtyping import Array, Bool, Float, UInt32
 
 from hjm_jax.arm.references import reference_histograms, reference_templates
 from hjm_jax.arm.regions import Geometry, depths, measure_widths
@@ -39,6 +39,8 @@ class Scene(NamedTuple):
             an image reference 1 - its score at frame 0's given pose (`penalty_gate`).
         likelihood_scale: the likelihood's inverse temperature (`Likelihood.scale`).
         lost_similarity: a joint is lost below this best similarity.
+        plates: (V, H, W) packed background plates, for the table's "plate" terms (None
+            without such terms); plate_ok: (V,) the views that have one.
     """
 
     cameras: Camera
@@ -52,6 +54,14 @@ class Scene(NamedTuple):
     gates: Float[Array, "views terms"]
     likelihood_scale: Float[Array, ""]
     lost_similarity: Float[Array, ""]
+    plates: UInt32[Array, "views height width"] | None = None
+    plate_ok: Bool[Array, " views"] | None = None
+
+
+def needs_plates(settings: Settings, chain: Chain, views: int) -> bool:
+    """Whether the term table of such a sequence has "plate" terms (background plates)."""
+    table = term_table(settings.likelihood.terms, chain, False, views)
+    return any(REGION_KINDS[t.region].compare == "plate" for t in table.terms)
 
 
 def scoring(settings: Settings, chain: Chain, keypoints: bool = False, views: int = 1) -> Scoring:
@@ -70,10 +80,12 @@ def make_scene(
     view_weights: Float[Array, " views"],
     traced: dict[str, Array],
     keypoints: bool = False,
+    plates: tuple[Frames, Bool[Array, " views"]] | None = None,
 ) -> Scene:
     """The scene of a sequence: references from frame 0 and its given pose, bone lengths,
     the proposal shape, and the traced settings (the term table's, with its keypoint terms
-    when the sequence has `keypoints`)."""
+    when the sequence has `keypoints`); `plates` (packed plates, which views have one) where
+    the table has "plate" terms."""
     regions, histogram = settings.regions, settings.histogram
     score_with = scoring(settings, chain, keypoints, cameras.R.shape[0])
     table = score_with.table
@@ -85,7 +97,10 @@ def make_scene(
     geometry = Geometry(widths, depths(cameras, pose))
     references = reference_histograms(regions, histogram, table, frame0, cameras, pose, geometry)
     templates = reference_templates(regions, table, frame0, cameras, pose, geometry)
-    evidence = Evidence(frame0, cameras, references, templates, geometry)
+    plate, plate_ok = plates if plates is not None else (None, None)
+    evidence = Evidence(
+        frame0, cameras, references, templates, geometry, plates=plate, plate_ok=plate_ok
+    )
     return Scene(
         cameras=cameras,
         references=references,
@@ -98,6 +113,8 @@ def make_scene(
         gates=penalty_gates(score_with, evidence, pose),
         likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
         lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
+        plates=plate,
+        plate_ok=plate_ok,
     )
 
 

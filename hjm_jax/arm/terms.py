@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, UInt32
+from jaxtyping import Array, Bool, Float, UInt32
 
 from hjm_jax.arm import appearance
 from hjm_jax.arm.regions import (
@@ -115,6 +115,27 @@ def template_colours(regions, frames, cameras, terms, pose, geometry):
     colours, inside = appearance.region_colours(frames, sizes, views, xs, ys)
     shape = (len(terms), uv.shape[0], xs.shape[-1])
     return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
+
+
+def plate_scores(likelihood, regions, evidence, terms, pose):
+    """(T, V) per term and view, how unlike the view's background plate the region's samples
+    are: each sample's colour distance from the plate (a share of the RGB cube's diagonal)
+    over `plate_contrast`, capped at 1, averaged with the sampler's weights over the samples
+    inside the view; 0 where a joint is behind the camera or the view has no plate."""
+    ev = evidence
+    uv, visible = project_pose(ev.cameras, pose)
+    widths = region_widths(regions, terms, ev.cameras, pose, ev.geometry)
+    views, xs, ys, ws = sample_regions(regions, terms, uv, widths, 1)
+    sizes = view_sizes(ev.cameras)
+    now, inside = appearance.region_colours(ev.frames, sizes, views, xs, ys)
+    plate, _ = appearance.region_colours(ev.plates, sizes, views, xs, ys)
+    distance = jnp.linalg.norm(now - plate, axis=-1) / (255.0 * 3**0.5)
+    unlike = jnp.minimum(distance / likelihood.plate_contrast, 1.0)
+    w = ws * inside.astype(jnp.float32)
+    score = jnp.sum(unlike * w, -1) / jnp.maximum(jnp.sum(w, -1), 1e-6)
+    score = score.reshape(len(terms), uv.shape[0])
+    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    return jnp.where(seen & ev.plate_ok[None, :], score, 0.0)
 
 
 def template_kernel(regions: Regions) -> Float[Array, " samples"]:
@@ -260,6 +281,8 @@ class Evidence(NamedTuple):
     templates: Float[Array, "views references samples 4"]
     geometry: Geometry | None
     keypoints: Float[Array, "views 2 3 3"] | None = None  # `pick_person`'s, for keypoint terms
+    plates: UInt32[Array, "views height width"] | None = None  # for "plate" terms
+    plate_ok: Bool[Array, " views"] | None = None  # the views that have a plate
 
 
 def term_scores(
@@ -321,6 +344,10 @@ def view_scores(
     for i in by_compare["prior"]:
         prior = PRIORS[table.terms[i].region](scoring.likelihood, pose)
         out[i] = jnp.broadcast_to(prior, (num_views,))
+    if plated := by_compare["plate"]:
+        chosen = tuple(table.terms[i] for i in plated)
+        sim = plate_scores(scoring.likelihood, regions, ev, chosen, pose)
+        out.update(zip(plated, sim, strict=True))
     if detected := by_compare["keypoint"]:
         chosen = tuple(table.terms[i] for i in detected)
         dens = keypoint_scores(

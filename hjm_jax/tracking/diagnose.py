@@ -21,6 +21,7 @@ from hjm_jax.errors import InputError
 from hjm_jax.settings import Settings
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import resolve
+from hjm_jax.tracking.stream import background_plates
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "chain"))
@@ -28,7 +29,13 @@ def _frame_scores(frame, poses, scene, *, settings, chain):
     score_with = scoring(settings, chain, views=scene.cameras.R.shape[0])
     which = tuple(range(len(score_with.table.terms)))
     evidence = terms.Evidence(
-        frame, scene.cameras, scene.references, scene.templates, scene.geometry
+        frame,
+        scene.cameras,
+        scene.references,
+        scene.templates,
+        scene.geometry,
+        plates=scene.plates,
+        plate_ok=scene.plate_ok,
     )
 
     def one(pose):
@@ -71,6 +78,7 @@ def term_scores(
         on_device(seq.init),
         on_device(seq.view_weights),
         options.settings.traced(),
+        background_plates(seq, options),
         static=programs.Static(settings, options.method, chain, options.particles),
     )
     out = []

@@ -76,11 +76,13 @@ def start(
     pose: Float[Array, "joints 3"],
     view_weights: Float[Array, " views"],
     traced: dict[str, Array],
+    plates: tuple[UInt32[Array, "views height width"], Bool[Array, " views"]] | None = None,
     *,
     static: Static,
 ) -> tuple[Scene, FilterState]:
-    """The scene (references from frame 0 and the given pose) and the initial state; with
-    two arms (pose (6, 3)) each arm's, stacked on a leading axis."""
+    """The scene (references from frame 0 and the given pose, the background plates where
+    the table has "plate" terms) and the initial state; with two arms (pose (6, 3)) each
+    arm's, stacked on a leading axis."""
 
     def one(arm_pose):
         scene = make_scene(
@@ -92,6 +94,7 @@ def start(
             view_weights,
             traced,
             static.keypoints,
+            plates,
         )
         tracked = arm_pose[np.asarray(static.chain.tracked)]
         return scene, make_filter(scene, static).init(jax.random.PRNGKey(0), tracked)

@@ -13,6 +13,7 @@ import itertools
 import os
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 
@@ -20,9 +21,11 @@ import jax
 import numpy as np
 
 from hjm_jax.arm import projection
-from hjm_jax.data import opencv
+from hjm_jax.arm.scene import needs_plates
+from hjm_jax.data import opencv, plates
 from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
+from hjm_jax.errors import HJMWarning
 from hjm_jax.filters import smoother
 from hjm_jax.joints import sides
 from hjm_jax.tracking import programs
@@ -37,9 +40,15 @@ class _OneDevice:
     """One sequence through the single-sequence programs; its results come as a list of one
     device's, as `_Sharded`'s do, and gain their batch axis of 1 in `collect`."""
 
-    def start(self, frame0, cameras, poses, weights, traced, key, static):
+    def start(self, frame0, cameras, poses, weights, traced, plates, key, static):
         scene, state = programs.start_jit(
-            jax.device_put(frame0[0, 0]), cameras[0], poses[0], weights[0], traced, static=static
+            jax.device_put(frame0[0, 0]),
+            cameras[0],
+            poses[0],
+            weights[0],
+            traced,
+            plates[0],
+            static=static,
         )
         return scene, state, key
 
@@ -61,7 +70,7 @@ class _Sharded:
     def __init__(self):
         self.devices = jax.local_devices()
 
-    def start(self, frame0, cameras, poses, weights, traced, key, static):
+    def start(self, frame0, cameras, poses, weights, traced, plates, key, static):
         scenes, states = [], []
         for b, device in enumerate(self.devices[: len(cameras)]):
             put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
@@ -71,6 +80,7 @@ class _Sharded:
                 put(poses[b]),
                 put(weights[b]),
                 put(traced),
+                put(plates[b]),
                 static=static,
             )
             scenes.append(scene)
@@ -160,8 +170,11 @@ def drive(
     poses = [projection.on_device(s.init) for s in filled]
     weights = [projection.on_device(s.view_weights) for s in filled]
     t0 = time.perf_counter()
+    plates = [background_plates(s, options) for s in filled]
+    timing["plates_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     scene, state, keys = devices.start(
-        frame0, cameras, poses, weights, traced, jax.random.PRNGKey(options.seed), static
+        frame0, cameras, poses, weights, traced, plates, jax.random.PRNGKey(options.seed), static
     )
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
@@ -229,6 +242,19 @@ def drive(
         for b, s in enumerate(seqs)
         if s is not None
     ]
+
+
+def background_plates(seq: Sequence, options: RunOptions):
+    """(packed plates (V, H, W), which views have one) where the term table has "plate"
+    terms (`hjm_jax.data.plates`: one more pass over the frames), else None. A view whose
+    camera moved has none, and a warning says so; the track goes on without it."""
+    if not needs_plates(options.settings, options.chain, seq.num_views):
+        return None
+    found = plates.background_plates(seq)
+    for v, reason in enumerate(found.reasons):
+        if reason:
+            warnings.warn(f"view {v}: no background plate: {reason}", HJMWarning, stacklevel=2)
+    return plates.pack(found.images), found.ok
 
 
 def _smooth(seq, b, estimates, infos, scene, static, options: RunOptions):
