@@ -153,6 +153,7 @@ def run(paths, views: int, settings: hjm.Settings, particles: int) -> dict:
             s, particles, settings=keypoints_only(settings)
         ),
         "HJM, both": lambda s: hjm.track(s, particles, settings=settings),
+        "HJM, both, smoothed": lambda s: hjm.track(s, particles, settings=settings, smooth=True),
     }
     rows = {name: [] for name in methods}
     times = {name: [] for name in methods}

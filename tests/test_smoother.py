@@ -256,3 +256,23 @@ def test_smooth_command_line(tmp_path, scene_sequence, capsys):
     np.testing.assert_allclose(read_joint_csv(out), want.joints, atol=1e-3)
     got = json.loads(info.read_text())["smoothed_ess"]
     np.testing.assert_allclose(got, want.info["smoothed_ess"], rtol=1e-5)
+
+
+def test_dry_run_says_what_smoothing_keeps(tmp_path, scene_sequence, capsys):
+    """`--dry-run --smooth` states the host memory the backward pass keeps: N (D + 1) floats
+    per joint and frame and the priors, 9.9 KB a frame at N = 200 with three joints."""
+    from test_io import make_folder
+
+    from hjm_jax.app.cli import main
+
+    frames, cam, truth = scene_sequence
+    folder = make_folder(tmp_path / "seq", frames[:40], cam, truth[:40])
+    assert main(["track", str(folder), "--dry-run", "--smooth"]) == 0
+    out = capsys.readouterr().out
+    want = 3 * (200 * 4 + 24) * 4 * 40 / 2**20
+    assert (
+        f"backward pass (--smooth): the particles of every frame kept on the host, {want:.1f} MiB"
+        in out
+    )
+    assert main(["track", str(folder), "--dry-run"]) == 0
+    assert "backward pass" not in capsys.readouterr().out

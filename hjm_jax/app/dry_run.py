@@ -39,7 +39,21 @@ def describe(seq, options: RunOptions) -> str:
         f"seed {options.seed}, {options.chunk_size} frames per chunk",
         f"# estimated memory: {(need + frames) / 2**20:.0f} MiB "
         f"(filter step {need / 2**20:.0f} MiB, frame chunk {frames / 2**20:.0f} MiB)",
+        *([smooth_line(seq, options)] if options.smooth else []),
         "# resolved settings (a file --config reads):",
         settings_to_toml(options.settings).rstrip("\n"),
     ]
     return "\n".join(lines)
+
+
+def smooth_line(seq, options: RunOptions) -> str:
+    """The backward pass's host memory: N (D + 1) float32 per joint, arm and frame, and the
+    priors beside them."""
+    from hjm_jax.joints import sides
+
+    joints = len(options.chain.tracked) * len(sides(seq.arm))
+    per_frame = joints * (options.particles * 4 + 3 + 2 * 9 + 2 + 1) * 4
+    return (
+        f"# backward pass (--smooth): the particles of every frame kept on the host, "
+        f"{per_frame * seq.num_frames / 2**20:.1f} MiB for this video"
+    )
