@@ -1,7 +1,8 @@
 """The README's "Your own recording", end to end: boards filmed by two cameras, `hjm
 calibrate`, the recording's videos beside the calibrated cameras, clicked joints, `hjm init`,
-`hjm track` with an overlay. The track, seen through the calibrated cameras, lands where the
-truth does through the true ones, about as well as tracking with the true cameras."""
+`hjm track` with an overlay. The track (three filter seeds), seen through the calibrated
+cameras, lands where the truth does through the true ones, about as well as tracking with
+the true cameras, and far nearer than holding frame 0's pose."""
 
 import json
 import shutil
@@ -16,6 +17,7 @@ from hjm_jax.joints import joint_names
 from hjm_jax.scenes.board import Board, board_poses, write_board_videos
 
 NAMES = joint_names("right")
+SEEDS = (0, 1, 2)  # filter seeds; the bounds were measured on 10-13
 
 
 def _image_error(track, cams, truth, true_cams):
@@ -76,29 +78,27 @@ def test_from_a_board_video_to_a_tracked_overlay(tmp_path, capsys):
     }
     (tmp_path / "clicks.json").write_text(json.dumps(clicks))
     assert main(["init", str(seq), "--pixels", str(tmp_path / "clicks.json")]) == 0
-    # 5. track, with an overlay
-    opts = ["--particles", "100", "--seed", "0"]
-    assert (
-        main(
-            [
-                "track",
-                str(seq),
-                "--out",
-                str(tmp_path / "own.csv"),
-                "--overlay",
-                str(tmp_path / "own.mp4"),
-                *opts,
-            ]
-        )
-        == 0
-    )
-    assert (tmp_path / "own.mp4").stat().st_size > 0
-    assert main(["track", str(true_seq), "--out", str(tmp_path / "true.csv"), *opts]) == 0
+    # 5. track, with an overlay; and again with other filter seeds, and with the true cameras
+    still = np.broadcast_to(truth[:1], truth.shape)
+    nothing = _image_error(still, true_cams, truth, true_cams)
+    own, reference = [], []
+    for seed in SEEDS:
+        opts = ["--particles", "100", "--seed", str(seed)]
+        overlay = ["--overlay", str(tmp_path / "own.mp4")] if seed == SEEDS[0] else []
+        out = tmp_path / f"own{seed}.csv"
+        assert main(["track", str(seq), "--out", str(out), *overlay, *opts]) == 0
+        true_out = tmp_path / f"true{seed}.csv"
+        assert main(["track", str(true_seq), "--out", str(true_out), *opts]) == 0
+        own.append(_image_error(read_joint_csv(out), cams, truth, true_cams))
+        reference.append(_image_error(read_joint_csv(true_out), true_cams, truth, true_cams))
     capsys.readouterr()
-    own = _image_error(read_joint_csv(tmp_path / "own.csv"), cams, truth, true_cams)
-    reference = _image_error(read_joint_csv(tmp_path / "true.csv"), true_cams, truth, true_cams)
-    # Measured over filter seeds 0-3 (elbow, wrist): calibrated 3.1-3.5 / 3.0-4.2 px, true
-    # cameras 2.5-3.0 / 3.8-4.1 px, a gap of at most 1.03 px; the do-nothing track 5.8 /
-    # 19.0 px. Bounds: the wrist under 6 px, and either joint within 2 px of the true cameras'.
-    assert own[1] < 6.0, own
-    assert np.all(own < reference + 2.0), (own, reference)
+    assert (tmp_path / "own.mp4").stat().st_size > 0
+    own, reference = np.array(own), np.array(reference)
+    # Measured on filter seeds 10-13 (elbow, wrist): calibrated 2.74-2.94 / 2.27-3.03 px,
+    # true cameras 2.32-3.29 / 3.06-3.81 px, calibrated less true at most +0.62 px (a mean of
+    # +0.13 / -0.67); holding frame 0's pose 5.79 / 18.96 px, which fails every bound. Bounds,
+    # about 1.5 times those: each seed's elbow under 0.75 and wrist under 0.25 of holding
+    # frame 0's pose, and the calibrated cameras within 1 px of the true ones over the seeds.
+    assert np.all(own[:, 0] < 0.75 * nothing[0]), (own, nothing)
+    assert np.all(own[:, 1] < 0.25 * nothing[1]), (own, nothing)
+    assert np.all(own.mean(0) < reference.mean(0) + 1.0), (own, reference)
