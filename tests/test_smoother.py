@@ -251,6 +251,7 @@ def test_smooth_command_line(tmp_path, scene_sequence, capsys):
     out, info = tmp_path / "t.csv", tmp_path / "info.json"
     argv = ["track", str(folder), "--out", str(out), "--particles", "50", "--smooth"]
     assert main([*argv, "--info", str(info)]) == 0
+    assert "ms/frame incl. compile, backward pass " in capsys.readouterr().out
     seq = hjm.load_sequence(folder)
     want = hjm.track(seq, particles=50, smooth=True)
     np.testing.assert_allclose(read_joint_csv(out), want.joints, atol=1e-3)

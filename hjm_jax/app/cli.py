@@ -421,9 +421,13 @@ def cmd_track(args) -> int:
 
         write_overlay(overlay, seq, result)
     ms = 1000.0 * result.timing["filter_s"] / max(seq.num_frames - 1, 1)
+    smoothed = ""
+    if "smooth_s" in result.timing:
+        per_frame = 1000.0 * result.timing["smooth_s"] / max(seq.num_frames - 1, 1)
+        smoothed = f", backward pass {per_frame:.2f} ms/frame incl. compile"
     print(
         f"tracked {seq.num_frames} frames ({args.method}, root {args.root}, N={args.particles}): "
-        f"{ms:.2f} ms/frame incl. compile; wrote {out}"
+        f"{ms:.2f} ms/frame incl. compile{smoothed}; wrote {out}"
     )
     if seq.truth is not None:
         print(format_table(evaluate(result, seq.truth, seq.cameras[0]), seq.arm))
