@@ -17,7 +17,7 @@ from hjm_jax.arm.regions import Geometry, depths, measure_widths
 from hjm_jax.arm.terms import Evidence, Scoring, Table, term_table, view_scores
 from hjm_jax.data.calibration import Camera
 from hjm_jax.joints import Chain
-from hjm_jax.settings import REGION_KINDS, Proposal, Settings
+from hjm_jax.settings import PLATE_REGIONS, REGION_KINDS, Proposal, Settings
 
 Frames = UInt32[Array, "views height width"]
 
@@ -61,7 +61,7 @@ class Scene(NamedTuple):
 def needs_plates(settings: Settings, chain: Chain, views: int) -> bool:
     """Whether the term table of such a sequence has "plate" terms (background plates)."""
     table = term_table(settings.likelihood.terms, chain, False, views)
-    return any(REGION_KINDS[t.region].compare == "plate" for t in table.terms)
+    return any(t.region in PLATE_REGIONS for t in table.terms)
 
 
 def scoring(settings: Settings, chain: Chain, keypoints: bool = False, views: int = 1) -> Scoring:

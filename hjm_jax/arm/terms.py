@@ -71,6 +71,17 @@ def term_table(
     return Table(terms, tuple(references), tuple(reference_of))
 
 
+def sampled_regions(regions: Regions, cameras: Camera, terms, pose, geometry, density: int = 1):
+    """Every term's region in every view for one arm pose: (V, J) which joints are in front
+    of each camera, each region's view, samples and weights (`sample_regions`), the views'
+    sizes, and (T, V) which regions have all their joints in front."""
+    uv, visible = project_pose(cameras, pose)
+    widths = region_widths(regions, terms, cameras, pose, geometry)
+    views, xs, ys, ws = sample_regions(regions, terms, uv, widths, density)
+    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    return views, xs, ys, ws, view_sizes(cameras), seen
+
+
 def histograms(
     regions: Regions,
     histogram: Histogram,
@@ -85,12 +96,10 @@ def histograms(
     """(T, V, cells) histograms of the terms' regions for one arm pose, and (T, V)
     visibility (every joint of the region in front of the camera); `kind` overrides
     `histogram.kind` ("soft" for gradients, always sampled bilinearly)."""
-    uv, visible = project_pose(cameras, pose)
     kind = kind or histogram.kind
-    widths = region_widths(regions, terms, cameras, pose, geometry)
-    views, xs, ys, ws = sample_regions(regions, terms, uv, widths, density)
-    sizes = view_sizes(cameras)
-    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    views, xs, ys, ws, sizes, seen = sampled_regions(
+        regions, cameras, terms, pose, geometry, density
+    )
     hist = appearance.region_histograms(
         frames,
         sizes,
@@ -103,17 +112,14 @@ def histograms(
         bandwidth=histogram.bandwidth,
         interpolation="bilinear" if kind == "soft" else histogram.interpolation,
     )
-    return hist.reshape(len(terms), uv.shape[0], -1), seen
+    return hist.reshape(len(terms), seen.shape[1], -1), seen
 
 
 def template_colours(regions, frames, cameras, terms, pose, geometry):
     """(T, V, S, 3) colours at the terms' template samples and (T, V, S) inside masks."""
-    uv, _ = project_pose(cameras, pose)
-    widths = region_widths(regions, terms, cameras, pose, geometry)
-    views, xs, ys, _ = sample_regions(regions, terms, uv, widths, 1)
-    sizes = view_sizes(cameras)
+    views, xs, ys, _, sizes, seen = sampled_regions(regions, cameras, terms, pose, geometry)
     colours, inside = appearance.region_colours(frames, sizes, views, xs, ys)
-    shape = (len(terms), uv.shape[0], xs.shape[-1])
+    shape = (len(terms), seen.shape[1], xs.shape[-1])
     return colours.reshape(*shape, 3), inside.reshape(shape).astype(jnp.float32)
 
 
@@ -123,18 +129,14 @@ def plate_scores(likelihood, regions, evidence, terms, pose):
     over `plate_contrast`, capped at 1, averaged with the sampler's weights over the samples
     inside the view; 0 where a joint is behind the camera or the view has no plate."""
     ev = evidence
-    uv, visible = project_pose(ev.cameras, pose)
-    widths = region_widths(regions, terms, ev.cameras, pose, ev.geometry)
-    views, xs, ys, ws = sample_regions(regions, terms, uv, widths, 1)
-    sizes = view_sizes(ev.cameras)
+    views, xs, ys, ws, sizes, seen = sampled_regions(regions, ev.cameras, terms, pose, ev.geometry)
     now, inside = appearance.region_colours(ev.frames, sizes, views, xs, ys)
     plate, _ = appearance.region_colours(ev.plates, sizes, views, xs, ys)
     distance = jnp.linalg.norm(now - plate, axis=-1) / (255.0 * 3**0.5)
     unlike = jnp.minimum(distance / likelihood.plate_contrast, 1.0)
     w = ws * inside.astype(jnp.float32)
     score = jnp.sum(unlike * w, -1) / jnp.maximum(jnp.sum(w, -1), 1e-6)
-    score = score.reshape(len(terms), uv.shape[0])
-    seen = jnp.stack([jnp.all(visible[:, np.asarray(t.joints)], axis=1) for t in terms])
+    score = score.reshape(seen.shape)
     return jnp.where(seen & ev.plate_ok[None, :], score, 0.0)
 
 

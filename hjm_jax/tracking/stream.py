@@ -170,7 +170,10 @@ def drive(
     poses = [projection.on_device(s.init) for s in filled]
     weights = [projection.on_device(s.view_weights) for s in filled]
     t0 = time.perf_counter()
-    plates = [background_plates(s, options) for s in filled]
+    # One pass over each real sequence's frames; padding entries share the lead's plates.
+    own = [background_plates(s, options) if s is not None else None for s in seqs]
+    lead_plates = next(p for p, s in zip(own, seqs, strict=True) if s is not None)
+    plates = [p if s is not None else lead_plates for p, s in zip(own, seqs, strict=True)]
     timing["plates_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     scene, state, keys = devices.start(
