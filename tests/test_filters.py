@@ -333,3 +333,83 @@ def test_reweight_evidence_and_bad_likelihoods():
             jax.random.PRNGKey(0), x, logw, resampler="systematic", threshold=threshold
         )
         np.testing.assert_allclose(np.asarray(carried), want, atol=1e-6)
+
+
+class TreeToy(ChainToy):
+    """A tree of the torso's shape on the chain toy's dynamics: a root with two children
+    (the shoulders), each with a child of its own (the elbows), every joint an offset from
+    its parent that follows `d_t = A d_{t-1} + N(0, Q)`, every joint observed with noise R."""
+
+    parents = (-1, 0, 0, 1, 2)
+
+
+def simulate_tree(seed, parents=TreeToy.parents):
+    rng = np.random.default_rng(seed)
+    offsets = np.zeros((len(parents), 3))
+    ys = []
+    for _ in range(T):
+        offsets = A * offsets + rng.normal(0, np.sqrt(Q), offsets.shape)
+        x = ancestry(parents) @ offsets
+        ys.append(x + rng.normal(0, np.sqrt(R), x.shape))
+    return np.zeros((len(parents), 3)), np.array(ys)
+
+
+def ancestry(parents):
+    """(K, K) 0/1: row j sums joint j's offset and its ancestors' (positions from offsets)."""
+    out = np.eye(len(parents))
+    for j, p in enumerate(parents):
+        if p >= 0:
+            out[j] += out[p]
+    return out
+
+
+def tree_kalman(ys, parents):
+    """The joint model's exact posterior means and variances of every joint's position:
+    state the offsets, observation the positions (`ancestry`)."""
+    k = len(parents)
+    F, H = A * np.eye(k), ancestry(parents)
+    means, variances = [], []
+    m, P = np.zeros((3, k)), np.zeros((k, k))
+    for y in ys:
+        m, P = m @ F.T, F @ P @ F.T + Q * np.eye(k)
+        gain = P @ H.T @ np.linalg.inv(H @ P @ H.T + R * np.eye(k))
+        m = m + (y.T - m @ H.T) @ gain.T
+        P = (np.eye(k) - gain @ H) @ P
+        means.append((m @ H.T).T)
+        variances.append(np.diag(H @ P @ H.T))
+    return np.array(means), np.array(variances)
+
+
+def tree_cascade(ys, parents):
+    """The HJM filter's answer on a tree: top-down, each joint's offset filtered on its own,
+    observed as its observation less its parent's estimate."""
+    means, variances = [None] * len(parents), [None] * len(parents)
+    for j, p in enumerate(parents):
+        above = means[p] if p >= 0 else 0.0
+        m, v = kalman(np.zeros(3), ys[:, j] - above)
+        means[j], variances[j] = above + m, v
+    return np.stack(means, 1), np.stack(variances, 1)
+
+
+def test_a_tree_against_a_cascade_of_kalman_filters():
+    """The HJM filter over a tree (a root with two children and two grandchildren, the
+    torso's shape) against the cascade of Kalman filters it factorises into, every joint's
+    posterior mean and variance at every frame (z statistics over runs, bounds as for the
+    chain); the joint model's exact answer differs from the cascade's (checked), so the test
+    tells a tree filtered top-down from one filtered whole."""
+    parents, n, runs = TreeToy.parents, 4000, 16
+    filt = make_hjm_filter(TreeToy(), num_particles=n)
+    z_mean, z_var, gaps = [], [], []
+    for seed in range(2):
+        x0, ys = simulate_tree(seed)
+        exact, other = tree_cascade(ys, parents), tree_kalman(ys, parents)
+        _, mean, var = run_with_moments(filt, x0, ys, "hjm", runs)
+        for value, want, z in ((mean, exact[0], z_mean), (var, exact[1][..., None], z_var)):
+            se = value.std(0, ddof=1) / np.sqrt(runs)
+            z.append(((value.mean(0) - want) / se).ravel())
+        se = mean.std(0, ddof=1) / np.sqrt(runs)
+        gaps.append(((other[0] - exact[0]) / se)[:, 1:].ravel())  # the joints below the root
+    for z in (np.concatenate(z_mean), np.concatenate(z_var)):
+        assert np.abs(z).max() < 6.0, np.abs(z).max()
+        assert np.mean(z**2) < 1.6, np.mean(z**2)
+    assert np.abs(np.concatenate(gaps)).max() > 10.0
