@@ -33,6 +33,7 @@ from hjm_jax.scenes.motions import built_in
 from hjm_jax.scenes.synth import synthesise
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import resolve
+from hjm_jax.tracking.stream import tracks_torso
 
 SEED_TABLE2 = {200: (3029, 14653), 150: (2066, 8650), 100: (1882, 5253), 50: (878, 2830)}
 SEED_TABLE3_WRIST = {  # N: {axis: (HJM mean, std, standard PF mean, std)}
@@ -105,7 +106,10 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
     settings = settings if settings is not None else USE["settings"]
     options = resolve(n, method, root, settings=settings, views=seq.num_views)
     arms = 2 if seq.arm == "both" else 1
-    static = programs.Static(options.settings.static(), method, options.chain, n, arms=arms)
+    torso = tracks_torso(seq, options)
+    static = programs.Static(
+        options.settings.static(), method, options.chain, n, arms=arms, torso=torso
+    )
     t0 = time.perf_counter()
     scene, state0 = programs.start_jit(
         jnp.asarray(packed[0]),
@@ -113,6 +117,7 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
         projection.on_device(seq.init),
         projection.on_device(seq.view_weights),
         options.settings.traced(),
+        torso=tuple(map(projection.on_device, seq.torso_points())) if torso else None,
         static=static,
     )
     jax.block_until_ready(state0)

@@ -27,6 +27,7 @@ from hjm_jax.settings import (
     Search,
     Settings,
     Term,
+    Torso,
 )
 
 __version__ = "0.1.0"
@@ -60,6 +61,7 @@ __all__ = [
     "Sequence",
     "Settings",
     "Term",
+    "Torso",
     "Track",
     "__version__",
     "evaluate",

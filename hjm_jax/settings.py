@@ -36,6 +36,7 @@ TERM_KINDS = ("similarity", "penalty", "density")
 ESTIMATORS = ("mode", "mean")
 VIEW_WEIGHTINGS = ("none", "visibility")
 PROPOSALS = ("fixed", "motion")
+TORSO_USES = ("auto", "off")
 
 
 class RegionKind(NamedTuple):
@@ -435,6 +436,34 @@ class Refinement(NamedTuple):
     decay: float = 0.7
 
 
+class Torso(NamedTuple):
+    """The torso as the hierarchy's root (`hjm_jax.body.torso`): tracked when `use` is
+    "auto" and init.json holds a torso point beside the arm (the other shoulder, `neck` or
+    `pelvis`; both arms always have one), each shoulder then a child of its place on it.
+
+    Attributes:
+        use: "auto" or "off" (every shoulder a free root).
+        position_std: the centre's random walk per frame and axis across the first view, mm.
+        depth_std: the same along the first view's axis, mm.
+        rotation_std: the rotation vector's per frame and axis, rad.
+        velocity_gain: the share of the last frame's motion predicted for the next.
+        max_speed: the predicted centre's motion is capped at this, mm per frame.
+        shrug_std: how far a shoulder strays from its place on the torso, mm.
+        width: the body rectangle's width (neck to pelvis), mm.
+        body_weight: the body rectangle's weight in the torso's likelihood.
+    """
+
+    use: str = "off"
+    position_std: float = 10.0
+    depth_std: float = 3.0
+    rotation_std: float = 0.03
+    velocity_gain: float = 0.8
+    max_speed: float = 60.0
+    shrug_std: float = 25.0
+    width: float = 300.0
+    body_weight: float = 1.0
+
+
 class Resampling(NamedTuple):
     """`method`: "systematic", "stratified" or "multinomial"; resample when the ESS is below
     `threshold` N (1.0: every frame)."""
@@ -455,6 +484,7 @@ COMPONENTS = {
     "refinement": Refinement,
     "resampling": Resampling,
     "recovery": Recovery,
+    "torso": Torso,
 }
 
 # The flat names of earlier versions' settings (and files): name -> (component, field).
@@ -537,6 +567,7 @@ class _Components(NamedTuple):
     refinement: Refinement = Refinement()
     resampling: Resampling = Resampling()
     recovery: Recovery = Recovery()
+    torso: Torso = Torso()
     block_size: int = 4096  # the naive filter scores its N^K particles in blocks of this many
 
 
@@ -594,6 +625,7 @@ class Settings(_Components):
         _one_of("estimator.kind", e.kind, ESTIMATORS)
         _one_of("likelihood.view_weighting", lk.view_weighting, VIEW_WEIGHTINGS)
         _one_of("proposal.shape", p.shape, PROPOSALS)
+        _one_of("torso.use", self.torso.use, TORSO_USES)
         if min(p.motion_gain, p.motion_along, p.motion_depth) < 0 or not p.motion_max > 0:
             raise InputError(
                 "settings.proposal.motion_gain, motion_along and motion_depth must be at "
@@ -615,10 +647,20 @@ class Settings(_Components):
             ("likelihood", "keypoint_std"),
             ("likelihood", "keypoint_outlier"),
             ("likelihood", "plate_contrast"),
+            ("torso", "position_std"),
+            ("torso", "depth_std"),
+            ("torso", "rotation_std"),
+            ("torso", "max_speed"),
+            ("torso", "shrug_std"),
+            ("torso", "width"),
         ]
         for component, name in positive:
             if not getattr(getattr(self, component), name) > 0:
                 raise InputError(f"settings.{component}.{name}: must be positive")
+        if not 0 <= self.torso.velocity_gain <= 1 or not self.torso.body_weight >= 0:
+            raise InputError(
+                "settings.torso.velocity_gain must be in [0, 1], body_weight at least 0"
+            )
         if not 0 <= lk.keypoint_swap < 1:
             raise InputError("settings.likelihood.keypoint_swap: must be in [0, 1)")
         if not 0 < r.width_edge < 1:

@@ -219,3 +219,39 @@ def flexion_past_range(pose: np.ndarray, max_flexion: float) -> float:
     cos = u @ f / np.linalg.norm(u) / np.linalg.norm(f)
     angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     return float(np.radians(max(angle - max_flexion, 0.0)))
+
+
+def turning_body(num_frames: int = 48, seed: int = 0, fps: float = 30.0):
+    """Both arms swinging (`both_arms_motion`) on a body that turns about its upright axis
+    (up to 25 degrees each way) and steps sideways (200 mm over the clip): {point: (T, 3)}
+    of the whole body, rigidly moved about the pelvis of frame 0."""
+    from hjm_jax.joints import joint_names
+    from hjm_jax.scenes.render import complete_body
+
+    rng = np.random.default_rng(seed)
+    arms = both_arms_motion(num_frames, fps, seed)
+    body = complete_body({n: arms[:, j] for j, n in enumerate(joint_names("both"))})
+    pivot = body["pelvis"][0].copy()
+    t = np.arange(num_frames) / fps
+    angle = np.deg2rad(25.0) * np.sin(2 * np.pi * rng.uniform(0.3, 0.5) * t + rng.uniform(0, 1))
+    angle -= angle[0]
+    shift = np.stack([200.0 * t / t[-1], np.zeros_like(t), np.zeros_like(t)], 1)
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.zeros((num_frames, 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    return {k: np.einsum("tij,tj->ti", rot, v - pivot) + pivot + shift for k, v in body.items()}
+
+
+def rendered_turning_body(num_frames: int = 48, seed: int = 0, scale: float = 0.5):
+    """(frames, camera, body) of `turning_body` seen from the front by the SPEC camera at
+    `scale`, rendered by the package's renderer."""
+    from hjm_jax.scenes.render import Look, procedural_background, render_view
+
+    rng = np.random.default_rng(seed)
+    body = turning_body(num_frames, seed)
+    cam = scaled_camera(scale)
+    w, h = cam.size
+    frames = render_view(
+        cam, body, background=procedural_background(h, w, rng), look=Look.random(rng), rng=rng
+    )
+    return frames, cam, body

@@ -43,10 +43,13 @@ from hjm_jax.settings import Settings
 
 class Observation(NamedTuple):
     """One frame as the arm model sees it: the views' packed pixels and, where the sequence
-    has keypoints, every view's detections (V, people, 2 arms, 3 joints, [u, v, conf])."""
+    has keypoints, every view's detections (V, people, 2 arms, 3 joints, [u, v, conf]);
+    with a tracked torso, the shoulder's place on it at the previous frame and this one
+    (`anchor`, (2, 3): the shoulder is then its child)."""
 
     frames: UInt32[Array, "views height width"]
     keypoints: Float[Array, "views people 2 3 3"] | None = None
+    anchor: Float[Array, "2 3"] | None = None
 
 
 def as_observation(obs) -> Observation:
@@ -193,11 +196,16 @@ class ArmModel:
         return mean - (1.0 - self.depth_gain) * (mean @ axis) * axis
 
     def predict(self, ctx: JointContext, x):
-        """Eq. (8)'s drift: the joint's own relative velocity, plus its parent's motion."""
+        """Eq. (8)'s drift: the joint's own relative velocity, plus its parent's motion; a
+        shoulder on a tracked torso moves with its place on it."""
         mean = self._relative_mean(ctx.model_state, ctx.j)
         if ctx.parent_now is None:  # a chain root, or the elbow below a fixed shoulder
             return x + mean
-        return x + (ctx.parent_now - ctx.parent_prev + mean)
+        moved = x + (ctx.parent_now - ctx.parent_prev + mean)
+        anchor = getattr(ctx.obs, "anchor", None)
+        if anchor is None:
+            return moved
+        return jnp.where(self._arm_joint(ctx.j) == 0, x + (anchor[1] - anchor[0]), moved)
 
     def noise_tril(self, j, state: ArmState) -> Float[Array, "3 3"]:
         """Square root of joint j's proposal covariance this frame, before the recovery's
@@ -469,6 +477,11 @@ class ArmModel:
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, state, reach)
         weights = self.view_weights(which, centre)
         scored = self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
+        anchor = getattr(ctx.obs, "anchor", None)
+        if arm_joint == 0 and anchor is not None:  # held near its place on the torso
+            shrug = self.settings.torso.shrug_std
+            d2 = jnp.sum((x - anchor[1]) ** 2, -1)
+            scored = scored._replace(log_likelihood=scored.log_likelihood - 0.5 * d2 / shrug**2)
         keypoints = evidence.keypoints
         if keypoints is None or not any(t.kind == "density" for t in self._terms(which)):
             return scored

@@ -90,6 +90,33 @@ def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.nda
     return pose
 
 
+def torso_from_init(data: Any, arm: str = "right", where: str = "init") -> tuple:
+    """(points (4, 3), known (4,)) of the torso's slots (`hjm_jax.body.torso.TORSO_SLOTS`:
+    the sequence's first arm's shoulder, the other shoulder, `neck`, `pelvis`) from
+    init.json's dict; a pose array gives the shoulders alone. Validated like the joints."""
+    pose = pose_from_init(data, arm, where)
+    points, known = np.zeros((4, 3)), np.zeros(4, bool)
+    points[0], known[0] = pose[0], True
+    if arm == "both":
+        points[1], known[1] = pose[3], True
+    other = {"right": "left", "left": "right", "both": None}[arm]
+    names = [(1, f"{other}_shoulder")] if other else []
+    for slot, name in [*names, (2, "neck"), (3, "pelvis")]:
+        if not isinstance(data, dict) or name not in data:
+            continue
+        try:
+            value = np.asarray(data[name], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: {name} must be three numbers (x, y, z) in mm") from None
+        if value.shape != (3,) or not np.all(np.isfinite(value)):
+            raise InputError(f"{where}: {name} must be three finite numbers (x, y, z) in mm")
+        points[slot], known[slot] = value, True
+    for slot in range(1, 4):
+        if known[slot] and np.linalg.norm(points[slot] - points[0]) < 1.0:
+            raise InputError(f"{where}: a torso point coincides with the shoulder")
+    return points, known
+
+
 def load_init(path: str | os.PathLike, arm: str = "right") -> np.ndarray:
     return pose_from_init(read_json(path), arm, str(path))
 

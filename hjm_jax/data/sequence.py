@@ -16,7 +16,13 @@ import numpy as np
 
 from hjm_jax.data.calibration import Camera, as_camera
 from hjm_jax.data.camera_files import sequence_cameras
-from hjm_jax.data.files import load_init, natural_key, pose_from_init, read_joint_csv
+from hjm_jax.data.files import (
+    natural_key,
+    pose_from_init,
+    read_joint_csv,
+    read_json,
+    torso_from_init,
+)
 from hjm_jax.data.keypoints import MAX_PEOPLE, from_array, view_keypoints
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
@@ -202,6 +208,9 @@ class Sequence:
     view_weights: np.ndarray | None = None
     # Per view None or (T, MAX_PEOPLE, 2, 3, 3) float32 detections (`data.keypoints`).
     keypoints: list[np.ndarray | None] | None = None
+    # The torso's points at frame 0, (4, 3) mm, and which init.json gave (`torso_from_init`;
+    # None: the shoulders of `init` alone).
+    torso: tuple[np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self):
         check_arm(self.arm)
@@ -255,6 +264,18 @@ class Sequence:
         """Whether some view has keypoints (then they are evidence beside the images)."""
         return self.keypoints is not None
 
+    def torso_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points (4, 3), known (4,)) of the torso at frame 0 (`torso_from_init`)."""
+        if self.torso is not None:
+            return self.torso
+        return torso_from_init(self.init, self.arm, f"{self.name} init")
+
+    @property
+    def has_torso(self) -> bool:
+        """Whether init.json holds a torso point beside the arm's shoulder (both arms
+        always do): the shoulder can hang on a tracked torso."""
+        return bool(self.torso_points()[1][1:].any())
+
     def without_keypoints(self) -> Sequence:
         """The same sequence, its keypoints ignored (`--no-keypoints`)."""
         return replace(self, keypoints=None)
@@ -295,6 +316,7 @@ class Sequence:
         else:
             cams = [as_camera(cameras, f"{name} camera")]
         pose = pose_from_init(init, arm, f"{name} init")
+        torso = torso_from_init(init, arm, f"{name} init")
         if truth is not None:
             truth = np.asarray(truth, np.float64)
             if not np.all(np.isfinite(truth)):
@@ -317,7 +339,7 @@ class Sequence:
                 )
                 for i, kp in enumerate(keypoints)
             ]
-        return cls(views, cams, pose, truth, arm, name, keypoints=kps)
+        return cls(views, cams, pose, truth, arm, name, keypoints=kps, torso=torso)
 
     @property
     def num_frames(self) -> int:
@@ -490,7 +512,9 @@ def load_sequence(
         raise InputError(f"{folder}: not a folder")
     if not (folder / "init.json").is_file():
         raise InputError(f"{folder}: no init.json (not a sequence folder)")
-    init = load_init(folder / "init.json", arm)
+    data = read_json(folder / "init.json")
+    init = pose_from_init(data, arm, str(folder / "init.json"))
+    torso = torso_from_init(data, arm, str(folder / "init.json"))
     view_dirs = view_folders(folder)
     views = [_frame_source(d) for d in view_dirs]
     sizes = [(v.shape[1], v.shape[0]) for v in views]
@@ -502,4 +526,6 @@ def load_sequence(
             view_keypoints(d, sides(arm)[0], v.num_frames, size, skeleton)
             for d, v, size in zip(view_dirs, views, sizes, strict=True)
         ]
-    return Sequence(views, cameras, init, truth, arm, folder.name, folder, keypoints=detections)
+    return Sequence(
+        views, cameras, init, truth, arm, folder.name, folder, keypoints=detections, torso=torso
+    )

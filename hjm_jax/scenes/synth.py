@@ -290,6 +290,9 @@ def synthesise(
             if keypoints is not None:
                 write_keypoints(d, cam, body, first, keypoints, rng, detector_model)
         init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names(arm))}
+        # The torso's points at frame 0 beside the arm (a tracked torso hangs the arm on them).
+        for name in (f"{other_arm(first)}_shoulder", "neck", "pelvis"):
+            init.setdefault(name, body[name][0].tolist())
         (tmp / "init.json").write_text(json.dumps(init, indent=1) + "\n")
         write_joint_csv(tmp / "truth.csv", truth, arm)
         replace_folder(tmp, out)

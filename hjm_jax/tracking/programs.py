@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,10 +20,12 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 
 from hjm_jax.arm.model import ArmModel, Observation
 from hjm_jax.arm.scene import Scene, make_scene
+from hjm_jax.body.torso import TorsoModel, make_torso_scene, place
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import (
     Filter,
     FilterState,
+    JointContext,
     StepInfo,
     scan_frames,
     weighted_mean,
@@ -45,6 +47,19 @@ class Static(NamedTuple):
     keypoints: bool = False  # the sequence has keypoints, used as evidence
     arms: int = 1  # 1, or 2 for both arms (`arm="both"`: the right arm, then the left)
     smooth: bool = False  # keep each frame's particles for the backward pass
+    torso: bool = False  # the torso is tracked, the root of the arms' shoulders
+
+
+class Body(NamedTuple):
+    """With a tracked torso, the carried state (or the scene) of the torso and the arms'."""
+
+    torso: Any
+    arms: Any
+
+    @property
+    def estimates(self):
+        """The arms' estimates (what a chunk reports per frame)."""
+        return self.arms.estimates
 
 
 def make_filter(scene: Scene, static: Static) -> Filter:
@@ -77,12 +92,14 @@ def start(
     view_weights: Float[Array, " views"],
     traced: dict[str, Array],
     plates: tuple[UInt32[Array, "views height width"], Bool[Array, " views"]] | None = None,
+    torso: tuple[Float[Array, "4 3"], Bool[Array, " 4"]] | None = None,
     *,
     static: Static,
 ) -> tuple[Scene, FilterState]:
     """The scene (references from frame 0 and the given pose, the background plates where
     the table has "plate" terms) and the initial state; with two arms (pose (6, 3)) each
-    arm's, stacked on a leading axis."""
+    arm's, stacked on a leading axis; with a tracked torso (`torso`: its points at frame 0
+    and which are known), `Body`s of the torso's and the arms'."""
 
     def one(arm_pose):
         scene = make_scene(
@@ -101,8 +118,99 @@ def start(
 
     pose = pose.astype(jnp.float32)
     if static.arms == 1:
-        return one(pose)
-    return lax.map(one, pose.reshape(static.arms, 3, 3))
+        scene, state = one(pose)
+    else:
+        scene, state = lax.map(one, pose.reshape(static.arms, 3, 3))
+    if not static.torso:
+        return scene, state
+    points, known = torso
+    points, known = points.astype(jnp.float32), known.astype(bool)
+    c0 = jnp.sum(jnp.where(known[:, None], points, 0.0), 0) / jnp.sum(known, dtype=jnp.float32)
+    local = jnp.where(known[:, None], points - c0, 0.0)
+    s = static.settings
+    torso_scene = make_torso_scene(s.torso, s.histogram, frame0, cameras, local, known, c0)
+    body_scene = Body(torso_scene, scene)
+    torso_state = torso_filter(body_scene, state, static).init(
+        jax.random.PRNGKey(0), torso_scene.start[None]
+    )
+    return body_scene, Body(torso_state, state)
+
+
+def torso_filter(scenes: Body, arm_states, static: Static, obs=None) -> Filter:
+    """The HJM filter over the torso alone (`torso_model`)."""
+    s = static.settings
+    return make_hjm_filter(
+        torso_model(scenes, arm_states, static, obs),
+        num_particles=static.num_particles,
+        resampler=s.resampling.method,
+        resample_threshold=s.resampling.threshold,
+        recovery=s.recovery,
+    )
+
+
+def torso_model(scenes: Body, arm_states, static: Static, obs=None) -> TorsoModel:
+    """The torso's `TorsoModel`, scored by the body rectangle and each arm's shoulder factor
+    at the shoulder a torso particle carries (the arms' states of the previous frame: their
+    elbows and wrists carried with it, as for a shoulder)."""
+    s, arm_scenes = static.settings, scenes.arms
+
+    def shoulder_scores(anchors):
+        def one(inputs):
+            arm, scene, state, at = inputs
+            model = ArmModel(scene, s, static.chain, static.keypoints)
+            ctx = JointContext(
+                0, state.estimates, None, None, state.model_state, arm_observation(obs, arm), True
+            )
+            return model.score(ctx, at).log_likelihood
+
+        if static.arms == 1:
+            return one((0, arm_scenes, arm_states, anchors[0]))
+        return jnp.sum(lax.map(one, (jnp.arange(static.arms), arm_scenes, arm_states, anchors)), 0)
+
+    one_scene = arm_scenes if static.arms == 1 else jax.tree.map(lambda a: a[0], arm_scenes)
+    return TorsoModel(
+        scenes.torso,
+        s.torso,
+        s.histogram,
+        one_scene.cameras,
+        one_scene.view_weights,
+        one_scene.likelihood_scale,
+        shoulder_scores,
+        tuple(range(static.arms)),
+    )
+
+
+def arm_observation(obs: Observation | None, arm, anchor=None) -> Observation | None:
+    """What arm `arm` sees of a frame: its own detections first (the keypoint array's two
+    arms swapped for arm 1), and its shoulder's place on the torso."""
+    if obs is None:
+        return None
+    kp = obs.keypoints
+    if kp is not None:  # (views, people, 2 arms, 3, 3): this arm first
+        kp = jnp.where(jnp.asarray(arm) == 0, kp, jnp.flip(kp, axis=-3))
+    return Observation(obs.frames, kp, anchor)
+
+
+def step_body(
+    key: PRNGKeyArray, state: Body, obs: Observation, *, scenes: Body, static: Static
+) -> tuple[Body, StepInfo]:
+    """One frame with a tracked torso: the torso first (drawn with `fold_in(key, 101)`),
+    then each arm, its shoulder a child of its place on the torso before and after."""
+    torso_key = jax.random.fold_in(key, 101)
+    filt = torso_filter(scenes, state.arms, static, obs)
+    torso_state, _ = filt.step(torso_key, state.torso, obs)
+    local = scenes.torso.local
+    before = place(state.torso.estimates[0], local)[: static.arms]
+    after = place(torso_state.estimates[0], local)[: static.arms]
+    anchors = jnp.stack([before, after], 1)  # (arms, 2, 3)
+    if static.arms == 1:
+        arm_obs = arm_observation(obs, 0, anchors[0])
+        arms, info = make_filter(scenes.arms, static).step(key, state.arms, arm_obs)
+    else:
+        arms, info = step_arms(
+            key, state.arms, obs, scenes=scenes.arms, static=static, anchors=anchors
+        )
+    return Body(torso_state, arms), info
 
 
 def run_chunk(
@@ -119,7 +227,9 @@ def run_chunk(
     """Filter one chunk of packed frames (and their keypoints, None without) in one scan,
     padded frames masked by `valid`. With two arms, `state` and `scene` are stacked per arm
     and so are the estimates and diagnostics: (chunk, arms, K, 3) and (chunk, arms, K)."""
-    if static.arms == 1:
+    if static.torso:
+        step = partial(step_body, scenes=scene, static=static)
+    elif static.arms == 1:
         step = make_filter(scene, static).step
     else:
         step = partial(step_arms, scenes=scene, static=static)
@@ -127,7 +237,13 @@ def run_chunk(
 
 
 def step_arms(
-    key: PRNGKeyArray, states: FilterState, obs: Observation, *, scenes: Scene, static: Static
+    key: PRNGKeyArray,
+    states: FilterState,
+    obs: Observation,
+    *,
+    scenes: Scene,
+    static: Static,
+    anchors: Float[Array, "arms 2 3"] | None = None,
 ) -> tuple[FilterState, StepInfo]:
     """One frame of each arm in turn, each filtered on its own from its own scene.
 
@@ -136,18 +252,17 @@ def step_arms(
     (the draws of a run of that arm alone, though not its track bit for bit: the map's
     body compiles apart, and a particle filter amplifies last-bit differences), arm a > 0
     `fold_in(key, a)`. Each arm reads its own detections as the sequence's arm and the
-    other arm's as the other.
+    other arm's as the other; with a tracked torso, each its shoulder's place on it
+    (`anchors`).
     """
     keys = jnp.stack([key] + [jax.random.fold_in(key, a) for a in range(1, static.arms)])
 
     def one(inputs):
-        arm, arm_key, state, scene = inputs
-        kp = obs.keypoints
-        if kp is not None:  # (views, people, 2 arms, 3, 3): this arm first
-            kp = jnp.where(arm == 0, kp, jnp.flip(kp, axis=-3))
-        return make_filter(scene, static).step(arm_key, state, Observation(obs.frames, kp))
+        arm, arm_key, state, scene, anchor = inputs
+        arm_obs = arm_observation(obs, arm, anchor)
+        return make_filter(scene, static).step(arm_key, state, arm_obs)
 
-    return lax.map(one, (jnp.arange(static.arms), keys, states, scenes))
+    return lax.map(one, (jnp.arange(static.arms), keys, states, scenes, anchors))
 
 
 # The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion

@@ -25,7 +25,7 @@ from hjm_jax.arm.scene import needs_plates
 from hjm_jax.data import opencv, plates
 from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
-from hjm_jax.errors import HJMWarning
+from hjm_jax.errors import HJMWarning, InputError
 from hjm_jax.filters import smoother
 from hjm_jax.joints import sides
 from hjm_jax.tracking import programs
@@ -40,7 +40,7 @@ class _OneDevice:
     """One sequence through the single-sequence programs; its results come as a list of one
     device's, as `_Sharded`'s do, and gain their batch axis of 1 in `collect`."""
 
-    def start(self, frame0, cameras, poses, weights, traced, plates, key, static):
+    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static):
         scene, state = programs.start_jit(
             jax.device_put(frame0[0, 0]),
             cameras[0],
@@ -48,6 +48,7 @@ class _OneDevice:
             weights[0],
             traced,
             plates[0],
+            torsos[0],
             static=static,
         )
         return scene, state, key
@@ -70,7 +71,7 @@ class _Sharded:
     def __init__(self):
         self.devices = jax.local_devices()
 
-    def start(self, frame0, cameras, poses, weights, traced, plates, key, static):
+    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static):
         scenes, states = [], []
         for b, device in enumerate(self.devices[: len(cameras)]):
             put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
@@ -81,6 +82,7 @@ class _Sharded:
                 put(weights[b]),
                 put(traced),
                 put(plates[b]),
+                put(torsos[b]),
                 static=static,
             )
             scenes.append(scene)
@@ -126,6 +128,7 @@ def drive(
     chunk = options.chunk_size
     # Keypoints are evidence where the sequences have them (a batch groups alike ones).
     with_keypoints = any(s.has_keypoints for s in real)
+    with_torso = tracks_torso(lead, options)
     static = programs.Static(
         options.settings.static(),
         options.method,
@@ -134,6 +137,7 @@ def drive(
         with_keypoints,
         len(sides(lead.arm)),
         options.smooth,
+        with_torso,
     )
     traced = options.settings.traced()
     devices = _Sharded() if sharded else _OneDevice()
@@ -176,8 +180,17 @@ def drive(
     plates = [p if s is not None else lead_plates for p, s in zip(own, seqs, strict=True)]
     timing["plates_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    torsos = [tuple(map(projection.on_device, s.torso_points())) for s in filled]
     scene, state, keys = devices.start(
-        frame0, cameras, poses, weights, traced, plates, jax.random.PRNGKey(options.seed), static
+        frame0,
+        cameras,
+        poses,
+        weights,
+        traced,
+        plates,
+        torsos if with_torso else [None] * num,
+        jax.random.PRNGKey(options.seed),
+        static,
     )
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
@@ -245,6 +258,24 @@ def drive(
         for b, s in enumerate(seqs)
         if s is not None
     ]
+
+
+def tracks_torso(seq: Sequence, options: RunOptions) -> bool:
+    """Whether the torso is tracked (`Torso.use` "auto", the HJM filter with a tracked
+    shoulder, and init.json holding a torso point beside the arm); the backward pass is
+    refused with it."""
+    on = (
+        options.settings.torso.use == "auto"
+        and options.method == "hjm"
+        and options.chain.root_tracked
+        and seq.has_torso
+    )
+    if on and options.smooth:
+        raise InputError(
+            f"{seq.name}: the backward pass (smooth) does not yet run with a tracked torso "
+            '(settings torso.use = "off" keeps free shoulders)'
+        )
+    return on
 
 
 def background_plates(seq: Sequence, options: RunOptions):
@@ -350,7 +381,7 @@ def run_streams(
     """Track many sequences, `batch_size` at once over all local devices.
 
     Sequences with the same number of views, padded frame size, arms, with or without
-    keypoints, are grouped; a group is
+    keypoints and a tracked torso, are grouped; a group is
     cut into programs of one sequence per local device (padded with masked empty entries),
     and `batch_size` / devices such programs (at most two per CPU core) run at once, each
     driven from its own host thread. A failing stream stops the others at their next chunk
@@ -359,7 +390,8 @@ def run_streams(
     width = jax.local_device_count()  # sequences per program: one per device
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(seqs):
-        key = (s.num_views, s.padded_shape, s.has_keypoints, len(sides(s.arm)))
+        torso = tracks_torso(s, options)
+        key = (s.num_views, s.padded_shape, s.has_keypoints, len(sides(s.arm)), torso)
         groups.setdefault(key, []).append(i)
     jobs = [m[i : i + width] for m in groups.values() for i in range(0, len(m), width)]
     lock, stop = threading.Lock(), threading.Event()

@@ -1,0 +1,1 @@
+"""The body the arms hang on: the torso as the root of the hierarchy."""
