@@ -238,14 +238,14 @@ def test_the_torso_likelihood_against_a_loop(torso_start):
 
 def turning_sequence(seed: int, frames: int = 48):
     """`rendered_turning_body` as a both-arm sequence whose init.json holds the neck and
-    pelvis: (sequence, camera)."""
+    pelvis: (sequence, camera, body)."""
     from helpers import rendered_turning_body
 
     video, cam, body = rendered_turning_body(frames, seed)
     truth = np.stack([body[n] for n in joint_names("both")], 1)
     init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names("both"))}
     init.update(neck=body["neck"][0].tolist(), pelvis=body["pelvis"][0].tolist())
-    return hjm.Sequence.from_arrays(video, cam, init, truth, arm="both"), cam
+    return hjm.Sequence.from_arrays(video, cam, init, truth, arm="both"), cam, body
 
 
 def test_both_arms_on_a_turning_torso():
@@ -254,15 +254,18 @@ def test_both_arms_on_a_turning_torso():
     joint within 12 px mean and each shoulder within 6 px, and the shoulders' distance
     apart, which the torso holds, off by at most 50 mm in any frame. Measured first on
     seeds 101-106: joints at most 8.5 px, shoulders 0.8-4.3 px, the distance 7-34 mm (free
-    shoulders: 12-114 mm; the do-nothing track 12-40 px). The second and third sequences,
-    of the same shapes, compile nothing."""
+    shoulders: 12-114 mm; the do-nothing track 12-40 px). The track's info holds the torso's
+    points: at frame 0 the given ones, the neck within 4 px (measured on seeds 101-106:
+    1.1-2.3 px, the do-nothing track 14.6), each arm's shoulder within 75 mm (three times
+    `shrug_std`) of its place on the torso (measured: at most 29 mm in a coordinate). The
+    second and third sequences, of the same shapes, compile nothing."""
     from helpers import count_compiles
 
     from hjm_jax.data.calibration import project_points
 
     settings = hjm.Settings(torso=hjm.Torso(use="auto"))
     for seed in range(3):
-        seq, cam = turning_sequence(seed)
+        seq, cam, body = turning_sequence(seed)
         with count_compiles() as compiled:
             track = hjm.track(seq, particles=100, settings=settings)
         if seed > 0:
@@ -274,6 +277,13 @@ def test_both_arms_on_a_turning_torso():
         apart = np.linalg.norm(got[:, 0] - got[:, 3], axis=-1)
         want = np.linalg.norm(truth[:, 0] - truth[:, 3], axis=-1)
         assert np.abs(apart - want)[1:].max() < 50.0, (seed, np.abs(apart - want).max())
+        names, torso = track.info["torso_points"], track.info["torso"]
+        assert names == ["right_shoulder", "left_shoulder", "neck", "pelvis"]
+        np.testing.assert_allclose(torso[0], seq.torso_points()[0])
+        neck = project_points(cam, torso[:, 2])[0] - project_points(cam, body["neck"])[0]
+        assert np.linalg.norm(neck, axis=-1)[1:].mean() < 4.0, seed
+        offset = np.linalg.norm(torso[:, :2] - got[:, [0, 3]], axis=-1)
+        assert offset.max() < 75.0, (seed, offset.max())
 
 
 def test_the_torso_from_the_command_line(tmp_path, capsys):

@@ -16,7 +16,9 @@ class Track:
     `info` holds, per frame and tracked joint (`info["joints"]` names them): `ess`, the
     effective sample size; `log_evidence`; `similarity`, the best particle's mean similarity
     of its factor's similarity terms; `lost`, whether the joint was flagged lost; `refined`,
-    how far gradient refinement moved its estimate (mm; 0 with refinement off).
+    how far gradient refinement moved its estimate (mm; 0 with refinement off). With a
+    tracked torso (`Torso.use`), `torso` (T, P, 3) mm: the torso's points init.json gave,
+    `torso_points` naming them (the shoulders, `neck`, `pelvis`), where the torso places them.
     """
 
     joints: np.ndarray

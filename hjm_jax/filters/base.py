@@ -195,6 +195,7 @@ class StepInfo(NamedTuple):
     lost: Bool[Array, " joints"]
     refined: Float[Array, " joints"]
     cloud: Cloud | None = None  # the filter's particles, when the backward pass needs them
+    torso: Float[Array, "points 3"] | None = None  # a tracked torso's points (programs)
 
 
 class Filter(NamedTuple):

@@ -210,7 +210,7 @@ def step_body(
         arms, info = step_arms(
             key, state.arms, obs, scenes=scenes.arms, static=static, anchors=anchors
         )
-    return Body(torso_state, arms), info
+    return Body(torso_state, arms), info._replace(torso=place(torso_state.estimates[0], local))
 
 
 def run_chunk(

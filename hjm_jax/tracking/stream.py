@@ -260,6 +260,13 @@ def drive(
     ]
 
 
+def torso_names(arm: str) -> list[str]:
+    """The names of the torso's point slots (`hjm_jax.body.torso.TORSO_SLOTS`) for `arm`."""
+    first = sides(arm)[0]
+    other = "left" if first == "right" else "right"
+    return [f"{first}_shoulder", f"{other}_shoulder", "neck", "pelvis"]
+
+
 def tracks_torso(seq: Sequence, options: RunOptions) -> bool:
     """Whether the torso is tracked (`Torso.use` "auto", the HJM filter with a tracked
     shoulder, and init.json holding a torso point beside the arm); the backward pass is
@@ -350,6 +357,11 @@ def _track(seq, b, estimates, infos, options: RunOptions, timing, smoothed=None)
         "lost": per_frame("lost", False).astype(bool),
         "refined": per_frame("refined", 0.0),
     }
+    if infos and infos[0].torso is not None:  # the torso's points the init gave, per frame
+        points, known = seq.torso_points()
+        later = [np.asarray(i.torso)[b] for i in infos]
+        info["torso_points"] = [n for n, kn in zip(torso_names(seq.arm), known, strict=True) if kn]
+        info["torso"] = np.concatenate([points[None], *later])[:t][:, known].astype(np.float64)
     if smoothed is not None:
         first = np.full((1, arms * k), float(particles))
         info["smoothed_ess"] = np.concatenate([first, smoothed[1].reshape(t - 1, arms * k)])
