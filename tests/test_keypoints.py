@@ -28,6 +28,7 @@ from hjm_jax.data.keypoints import (
     write_openpose_folder,
 )
 from hjm_jax.errors import InputError
+from hjm_jax.joints import joint_names
 from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import complete_body
 
@@ -487,7 +488,8 @@ def test_init_from_keypoints_triangulates_frame_0_and_measures_the_bones(tmp_pat
             )
             == 0
         )
-        truth = json.loads((seq / "init.json").read_text())
+        given = json.loads((seq / "init.json").read_text())  # the arm, and the torso's points
+        truth = {n: given[n] for n in joint_names("right")}
         assert main(["init", str(seq), "--from-keypoints"]) == 2  # init.json exists
         assert main(["init", str(seq), "--from-keypoints", "--force"]) == 0
         got = json.loads((seq / "init.json").read_text())
@@ -511,7 +513,8 @@ def test_init_from_keypoints_of_both_arms(tmp_path):
         seq = tmp_path / f"s{seed}"
         argv = ["--views", "2", "--frames", "40", "--seed", str(seed), "--keypoints", "csv"]
         assert main(["synth", "reach", *argv, "--arm", "both", "--out", str(seq)]) == 0
-        truth = json.loads((seq / "init.json").read_text())
+        given = json.loads((seq / "init.json").read_text())  # the arms, the neck and pelvis
+        truth = {n: given[n] for n in joint_names("both")}
         if main(["init", str(seq), "--from-keypoints", "--arm", "both", "--force"]) != 0:
             continue
         got = json.loads((seq / "init.json").read_text())
