@@ -258,6 +258,9 @@ class Proposal(NamedTuple):
             wrist's particles drawn where their detection's ray (in the view most confident
             of it) meets the bone sphere, near or far, importance-corrected; 0: off. With
             keypoints present it takes the place of `image_fraction`.
+        keypoint_root: a tracked shoulder's share too, drawn on its detection's ray at
+            the depth its dynamics predict (a free root has no sphere); off: measured, it
+            does not pay (docs/records/2026-12-19-shoulder-keypoint-draws.md).
     """
 
     root_variance_across: float = 40.0
@@ -274,6 +277,7 @@ class Proposal(NamedTuple):
     image_grid: int = 16
     image_sharpness: float = 20.0
     keypoint_fraction: float = 0.2
+    keypoint_root: bool = False
 
 
 class Regions(NamedTuple):

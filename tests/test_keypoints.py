@@ -174,6 +174,82 @@ def test_draws_from_a_detection_lie_on_the_sphere_where_it_points():
     assert 4 * np.pi * radius**2 * g.mean() == pytest.approx(1.0, abs=0.1)
 
 
+def test_draws_on_a_shoulder_ray_and_their_density():
+    """A tracked shoulder's draws from its keypoint (`seeding.ray_draw`): they project
+    around the detection with its std and lie at the predicted depth with its std (means
+    within 0.1 std, rms within 10 %, 4 000 draws), and the density integrates to 1 over the
+    volume (Monte Carlo over a box, 400 000 uniform points, within 5 %), and so does the
+    dynamics' mixture of Gaussians. The mixture of both (`proposals.ray_mixture`):
+    exp(log prior / proposal) averages 1 over its own draws (an unbiased weight), within 4
+    standard errors."""
+    from hjm_jax.arm.proposals import ray_mixture
+    from hjm_jax.settings import Proposal
+
+    cam = camera_from_dict(
+        {
+            "width": 640,
+            "height": 480,
+            "K": [[700.0, 0.5, 320], [0, 705, 240], [0, 0, 1]],
+            "dist": [0.05, -0.02, 0.0, 0.0, 0.0],
+            "R": [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]],
+            "t": [0.0, 1300.0, 3500.0],
+        }
+    )
+    one = jax.tree.map(lambda a: a[0], stack([cam]))
+    shoulder = np.array([-200.0, 0.0, 1400.0])
+    det, _ = project_points(cam, shoulder[None])
+    depth = float((np.asarray(cam.R) @ shoulder + np.ravel(cam.t))[2])
+    std, depth_std = 6.0, 40.0
+    args = (jnp.asarray(det[0], jnp.float32), jnp.float32(std))
+    depths = (jnp.float32(depth), jnp.float32(depth_std))
+    x = np.asarray(seeding.ray_draw(jax.random.PRNGKey(1), one, *args, *depths, 4000))
+    px, _ = project_points(cam, x)
+    off = px - det[0]
+    assert np.all(np.abs(off.mean(0)) < 0.1 * std + 0.3)
+    assert np.sqrt(np.mean(np.sum(off**2, -1)) / 2) == pytest.approx(std, rel=0.1)
+    z = x @ np.asarray(cam.R)[2] + np.ravel(cam.t)[2]
+    assert abs(z.mean() - depth) < 0.1 * depth_std
+    assert z.std() == pytest.approx(depth_std, rel=0.1)
+    # the density over a box holding all but a sliver of it (+-5 std in depth, +-6 px wide)
+    lo, hi = x.min(0) - 60.0, x.max(0) + 60.0
+    u = np.random.default_rng(3).uniform(lo, hi, (400_000, 3))
+    g = np.exp(
+        np.asarray(
+            jax.jit(seeding.ray_log_density)(one, *args, *depths, jnp.asarray(u, jnp.float32)),
+            np.float64,
+        )
+    )
+    assert np.prod(hi - lo) * g.mean() == pytest.approx(1.0, abs=0.05)
+    # the dynamics' mixture density integrates to 1 (a box of +-5 std about its means)
+    rng = np.random.default_rng(4)
+    means = jnp.asarray(shoulder + rng.normal(0, 15.0, (200, 3)), jnp.float32)
+    tril = jnp.asarray(np.diag([8.0, 30.0, 8.0]), jnp.float32)  # wide along the view
+    lo = np.asarray(means).min(0) - 5 * np.array([8.0, 30.0, 8.0])
+    hi = np.asarray(means).max(0) + 5 * np.array([8.0, 30.0, 8.0])
+    u = np.random.default_rng(5).uniform(lo, hi, (400_000, 3))
+    p = np.exp(
+        np.asarray(
+            jax.jit(seeding.log_gaussian_mixture)(jnp.asarray(u, jnp.float32), means, tril),
+            np.float64,
+        )
+    )
+    assert np.prod(hi - lo) * p.mean() == pytest.approx(1.0, abs=0.05)
+    # the mixture's weights over its own draws
+    proposal = Proposal(keypoint_fraction=0.3)
+    ratios = []
+    for k in range(40):
+        key = jax.random.PRNGKey(100 + k)
+        dyn = means + jax.random.normal(jax.random.fold_in(key, 9), means.shape) @ tril.T
+        detection = jnp.asarray([*det[0] + 8.0, 1.0], jnp.float32)  # the detection aside
+        mixed, log_ratio = jax.jit(ray_mixture, static_argnums=1)(
+            key, proposal, one, detection, jnp.float32(std), dyn, means, tril
+        )
+        ratios.append(np.exp(np.asarray(log_ratio, np.float64)))
+    ratios = np.concatenate(ratios)
+    se = ratios.std() / np.sqrt(ratios.size)
+    assert abs(ratios.mean() - 1.0) < 4 * se + 1e-3, (ratios.mean(), se)
+
+
 def _person(rng, t=5):
     return np.concatenate(
         [rng.uniform(10, 600, (t, 2, 3, 2)), rng.uniform(0.1, 1, (t, 2, 3, 1))], -1

@@ -23,7 +23,7 @@ from hjm_jax.arm import references as refs
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.arm.projection import project
-from hjm_jax.arm.proposals import image_mixture, keypoint_mixture, motion_tril
+from hjm_jax.arm.proposals import image_mixture, keypoint_mixture, motion_tril, ray_mixture
 from hjm_jax.arm.refine import refine
 from hjm_jax.arm.scene import Scene, scoring
 from hjm_jax.arm.terms import (
@@ -327,7 +327,7 @@ class ArmModel:
 
     def _from_keypoints(self, key, ctx: JointContext, x, means, spread, wide):
         """`proposals.keypoint_mixture` in the view most confident of the joint's detection
-        (an arm joint's: a tracked shoulder keeps its draws). Of this arm's detection and
+        (a tracked shoulder's: `proposals.ray_mixture`). Of this arm's detection and
         the other arm's, the one nearer the prediction is drawn from: through a left/right
         swap the draws stay on this arm."""
         scene, arm_joint = self.scene, self._arm_joint(ctx.j)
@@ -343,20 +343,20 @@ class ArmModel:
         own = own.at[v, :2].set(jnp.where(swapped, other[:2], own[v, :2]))
         std = keypoint_std_px(self.settings.likelihood, scene.cameras, scene.geometry, arm_joint)
         tril = spread * self.noise_tril(ctx.j, ctx.model_state)
-        # A tracked shoulder has no sphere to meet: its detection is not drawn from.
-        detection = jnp.where(arm_joint == 0, own[v] * jnp.asarray([1.0, 1.0, 0.0]), own[v])
-        return keypoint_mixture(
-            key,
-            self.settings.proposal,
-            camera,
-            detection,
-            std[v],
-            self._sphere(arm_joint, ctx.current),
-            x,
-            means,
-            tril,
-            wide,
-        )
+        p = self.settings.proposal
+
+        def on_sphere(_):
+            sphere = self._sphere(arm_joint, ctx.current)
+            return keypoint_mixture(key, p, camera, own[v], std[v], sphere, x, means, tril, wide)
+
+        def on_ray(_):  # a tracked shoulder has no sphere: its ray at the predicted depth
+            if not p.keypoint_root:
+                return x, jnp.zeros(x.shape[0], x.dtype)
+            return ray_mixture(key, p, camera, own[v], std[v], x, means, tril)
+
+        if isinstance(arm_joint, int):
+            return on_ray(None) if arm_joint == 0 else on_sphere(None)
+        return lax.cond(arm_joint == 0, on_ray, on_sphere, None)
 
     def _image_term(self):
         """(index, term) in the table of `Proposal.image_term`, None when it is not there."""

@@ -119,3 +119,35 @@ def keypoint_mixture(
     usable = detection[2] > 0
     zeros = jnp.zeros(x.shape[0], x.dtype)
     return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)
+
+
+def ray_mixture(
+    key: PRNGKeyArray,
+    proposal: Proposal,
+    camera: Camera,
+    detection: Float[Array, " 3"],
+    std_px: Float[Array, ""],
+    x: Float[Array, "particles 3"],
+    means: Float[Array, "particles 3"],
+    tril: Float[Array, "3 3"],
+) -> tuple[Float[Array, "particles 3"], Float[Array, " particles"]]:
+    """For a joint with no sphere (a tracked shoulder): the last `keypoint_fraction` of the
+    particles `x` replaced by draws on the detection's ray at the depth the dynamics predict
+    (the mean prediction's depth in this view, the prior's std along the camera's axis:
+    `seeding.ray_draw`), and every particle's log(prior / proposal) under the mixture of
+    the dynamics (each prediction's Gaussian of `tril`) and the draw. Where the joint is not
+    detected, `x` unchanged and zeros."""
+    num = int(round(proposal.keypoint_fraction * x.shape[0]))
+    axis = camera.R[2]
+    depth = jnp.mean(means, axis=0) @ axis + camera.t[2]
+    depth_std = jnp.sqrt(jnp.maximum(jnp.sum((tril.T @ axis) ** 2), 1.0))
+    uv = detection[:2]
+    drawn = seeding.ray_draw(jax.random.fold_in(key, 4), camera, uv, std_px, depth, depth_std, num)
+    mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
+    log_p = seeding.log_gaussian_mixture(mixed, means, tril)
+    log_g = seeding.ray_log_density(camera, uv, std_px, depth, depth_std, mixed)
+    share = proposal.keypoint_fraction
+    log_q = jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
+    usable = detection[2] > 0
+    zeros = jnp.zeros(x.shape[0], x.dtype)
+    return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)

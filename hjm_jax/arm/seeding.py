@@ -269,3 +269,63 @@ def keypoint_log_density(
     d2 = jnp.sum((uv - detection) ** 2, -1)
     log_pixel = -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
     return log_pixel + _log_area(camera, centre, points) - jnp.log(2.0)
+
+
+def ray_draw(
+    key: PRNGKeyArray,
+    camera: Camera,
+    detection: Float[Array, " 2"],
+    std_px: Float[Array, ""],
+    depth: Float[Array, ""],
+    depth_std: Float[Array, ""],
+    num: int,
+) -> Float[Array, "num 3"]:
+    """`num` points where a keypoint says a joint with no sphere (a tracked shoulder) is: a
+    pixel from a Gaussian of `std_px` around the detection, on its ray at a depth along the
+    camera's axis from a Gaussian of `depth_std` around `depth`."""
+    k_pixel, k_depth = jax.random.split(key)
+    uv = detection + std_px * jax.random.normal(k_pixel, (num, 2), jnp.float32)
+    z = depth + depth_std * jax.random.normal(k_depth, (num,), jnp.float32)
+
+    def lift(uv, z):
+        origin, direction = pixel_ray(camera, uv)
+        return origin + direction * (z / jnp.maximum(direction @ camera.R[2], 1e-6))
+
+    return jax.vmap(lift)(uv, z)
+
+
+def ray_log_density(
+    camera: Camera,
+    detection: Float[Array, " 2"],
+    std_px: Float[Array, ""],
+    depth: Float[Array, ""],
+    depth_std: Float[Array, ""],
+    points: Float[Array, "points 3"],
+) -> Float[Array, " points"]:
+    """Log density (per mm^3) of `ray_draw` at `points`: the pixel's Gaussian times the
+    depth's, times the pixels and depth per unit volume, fx fy / z^2 (a pinhole's; the
+    distortion's own Jacobian is left out, close to 1 near the detection)."""
+    uv, _ = jax.vmap(project, (None, 0))(camera, points)
+    z = jnp.maximum(points @ camera.R[2] + camera.t[2], 1.0)
+    d2 = jnp.sum((uv - detection) ** 2, -1)
+    log_pixel = -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
+    dz = (z - depth) / depth_std
+    log_depth = -0.5 * dz * dz - jnp.log(jnp.sqrt(2.0 * jnp.pi) * depth_std)
+    return log_pixel + log_depth + jnp.log(camera.K[0, 0] * camera.K[1, 1]) - 2.0 * jnp.log(z)
+
+
+def log_gaussian_mixture(
+    points: Float[Array, "points 3"],
+    means: Float[Array, "particles 3"],
+    scale_tril: Float[Array, "3 3"],
+) -> Float[Array, " points"]:
+    """Log density (per mm^3) at `points` of the equal mixture over `means` of Gaussians
+    of covariance L L^T (`scale_tril`, any square root): a free joint's dynamics draw."""
+    chol = jnp.linalg.cholesky(scale_tril @ scale_tril.T)  # any square root will do
+    d = points[:, None, :] - means[None, :, :]  # (M, N, 3)
+    z = jax.scipy.linalg.solve_triangular(chol, d.reshape(-1, 3).T, lower=True)
+    z = z.T.reshape(d.shape)
+    log_k = -0.5 * jnp.sum(z * z, -1)  # (M, N)
+    log_det = jnp.sum(jnp.log(jnp.diagonal(chol)))
+    norm = 1.5 * jnp.log(2.0 * jnp.pi) + log_det + jnp.log(float(means.shape[0]))
+    return jax.nn.logsumexp(log_k, axis=1) - norm
