@@ -121,12 +121,9 @@ def test_the_person_nearest_the_arm_is_picked_in_every_view():
     np.testing.assert_array_equal(got[1], kp[1, 2])
 
 
-def test_draws_from_a_detection_lie_on_the_sphere_where_it_points():
-    """Draws from a keypoint lie on the bone sphere and project around the detection with
-    its std (the mean within 0.1 std, the radial rms within 10%, 4 000 draws); the density
-    integrates to 1 over the sphere within 10% (Monte Carlo, 400 000 uniform points; rays
-    that graze the sphere lose a little)."""
-    cam = camera_from_dict(
+def skewed_camera():
+    """The SPEC camera's pose with skew and distortion, 640 x 480."""
+    return camera_from_dict(
         {
             "width": 640,
             "height": 480,
@@ -136,6 +133,14 @@ def test_draws_from_a_detection_lie_on_the_sphere_where_it_points():
             "t": [0.0, 1300.0, 3500.0],
         }
     )
+
+
+def test_draws_from_a_detection_lie_on_the_sphere_where_it_points():
+    """Draws from a keypoint lie on the bone sphere and project around the detection with
+    its std (the mean within 0.1 std, the radial rms within 10%, 4 000 draws); the density
+    integrates to 1 over the sphere within 10% (Monte Carlo, 400 000 uniform points; rays
+    that graze the sphere lose a little)."""
+    cam = skewed_camera()
     one = jax.tree.map(lambda a: a[0], stack([cam]))
     centre, radius = np.array([-250.0, 0.0, 1120.0]), 250.0
     wrist = centre + radius * np.array([0.4, -0.8, -0.45]) / np.linalg.norm([0.4, -0.8, -0.45])
@@ -185,16 +190,7 @@ def test_draws_on_a_shoulder_ray_and_their_density():
     from hjm_jax.arm.proposals import ray_mixture
     from hjm_jax.settings import Proposal
 
-    cam = camera_from_dict(
-        {
-            "width": 640,
-            "height": 480,
-            "K": [[700.0, 0.5, 320], [0, 705, 240], [0, 0, 1]],
-            "dist": [0.05, -0.02, 0.0, 0.0, 0.0],
-            "R": [[1.0, 0, 0], [0, 0, -1], [0, 1, 0]],
-            "t": [0.0, 1300.0, 3500.0],
-        }
-    )
+    cam = skewed_camera()
     one = jax.tree.map(lambda a: a[0], stack([cam]))
     shoulder = np.array([-200.0, 0.0, 1400.0])
     det, _ = project_points(cam, shoulder[None])
