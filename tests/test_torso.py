@@ -47,7 +47,7 @@ def test_place_against_a_loop():
     rng = np.random.default_rng(1)
     points = rng.normal(size=(4, 3)) * 200 + [0, 0, 1400]
     known = np.array([True, True, False, True])
-    c0, local = torso_frame(points, known)
+    c0, local = torso_frame(points, known, np)
     np.testing.assert_allclose(c0, points[known].mean(0))
     assert np.all(local[~known] == 0)
     poses = np.concatenate([rng.normal(size=(16, 3)) * 300, rng.normal(size=(16, 3))], 1)

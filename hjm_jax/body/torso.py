@@ -22,7 +22,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import appearance
@@ -62,14 +61,11 @@ def place(pose: Float[Array, " 6"], local: Float[Array, "points 3"]) -> Float[Ar
     return pose[:3] + local @ rotation_matrix(pose[3:]).T
 
 
-def torso_frame(
-    points: Float[np.ndarray, "4 3"], known: Bool[np.ndarray, " 4"]
-) -> tuple[np.ndarray, np.ndarray]:
+def torso_frame(points: Float[Array, "4 3"], known: Bool[Array, " 4"], xp=jnp):
     """(c0 (3,), local (4, 3)): the known points' mean and each slot less it (zeros where
-    unknown). NumPy, at the edge."""
-    points = np.where(known[:, None], np.asarray(points, np.float64), 0.0)
-    c0 = points[known].mean(0)
-    return c0, np.where(known[:, None], points - c0, 0.0)
+    unknown); in NumPy with `xp=np`."""
+    c0 = xp.where(known[:, None], points, 0.0).sum(0) / known.sum(dtype=points.dtype)
+    return c0, xp.where(known[:, None], points - c0, 0.0)
 
 
 class TorsoScene(NamedTuple):
@@ -221,9 +217,10 @@ class TorsoModel:
     def points(self, x: Float[Array, "particles 6"]) -> Float[Array, "particles 4 3"]:
         return jax.vmap(place, in_axes=(0, None))(x, self.scene.local)
 
-    def body_scores(self, frames, x) -> tuple[Array, Array]:
-        """(P,) the body rectangle's log-likelihood, -scale body_weight sum_v w_v (1 - rho_v),
-        rho against its frame-0 histogram, and its mean similarity over the views."""
+    def body_scores(self, frames, points) -> tuple[Array, Array]:
+        """(P,) the body rectangle's log-likelihood at each particle's points (P, 4, 3),
+        -scale body_weight sum_v w_v (1 - rho_v), rho against its frame-0 histogram, and
+        its mean similarity over the views."""
         scene = self.scene
 
         def one(points):
@@ -233,14 +230,14 @@ class TorsoModel:
             cost = self.torso.body_weight * jnp.sum(w * (1.0 - sim))
             return -self.scale * cost, jnp.sum(w * sim) / jnp.maximum(jnp.sum(w), 1e-6)
 
-        ll, sim = jax.vmap(one)(self.points(x))
+        ll, sim = jax.vmap(one)(points)
         on = scene.has_body
         return jnp.where(on, ll, 0.0), jnp.where(on, sim, 1.0)
 
     def score(self, ctx: JointContext, x) -> Scored:
         points = self.points(x)  # (P, 4, 3)
         anchors = jnp.stack([points[:, s] for s in self.slots])  # (arms, P, 3)
-        ll_body, sim = self.body_scores(ctx.obs.frames, x)
+        ll_body, sim = self.body_scores(ctx.obs.frames, points)
         return Scored(ll_body + self.shoulder_scores(anchors), sim)
 
     def estimate(self, ctx: JointContext, log_weights, x):

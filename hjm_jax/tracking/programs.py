@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt32
 
 from hjm_jax.arm.model import ArmModel, Observation
 from hjm_jax.arm.scene import Scene, make_scene
-from hjm_jax.body.torso import TorsoModel, make_torso_scene, place
+from hjm_jax.body.torso import TorsoModel, make_torso_scene, place, torso_frame
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import (
     Filter,
@@ -124,9 +124,8 @@ def start(
     if not static.torso:
         return scene, state
     points, known = torso
-    points, known = points.astype(jnp.float32), known.astype(bool)
-    c0 = jnp.sum(jnp.where(known[:, None], points, 0.0), 0) / jnp.sum(known, dtype=jnp.float32)
-    local = jnp.where(known[:, None], points - c0, 0.0)
+    known = known.astype(bool)
+    c0, local = torso_frame(points.astype(jnp.float32), known)
     s = static.settings
     torso_scene = make_torso_scene(s.torso, s.histogram, frame0, cameras, local, known, c0)
     body_scene = Body(torso_scene, scene)
@@ -200,17 +199,11 @@ def step_body(
     filt = torso_filter(scenes, state.arms, static, obs)
     torso_state, _ = filt.step(torso_key, state.torso, obs)
     local = scenes.torso.local
+    now = place(torso_state.estimates[0], local)
     before = place(state.torso.estimates[0], local)[: static.arms]
-    after = place(torso_state.estimates[0], local)[: static.arms]
-    anchors = jnp.stack([before, after], 1)  # (arms, 2, 3)
-    if static.arms == 1:
-        arm_obs = arm_observation(obs, 0, anchors[0])
-        arms, info = make_filter(scenes.arms, static).step(key, state.arms, arm_obs)
-    else:
-        arms, info = step_arms(
-            key, state.arms, obs, scenes=scenes.arms, static=static, anchors=anchors
-        )
-    return Body(torso_state, arms), info._replace(torso=place(torso_state.estimates[0], local))
+    anchors = jnp.stack([before, now[: static.arms]], 1)  # (arms, 2, 3)
+    arms, info = step_arms(key, state.arms, obs, scenes=scenes.arms, static=static, anchors=anchors)
+    return Body(torso_state, arms), info._replace(torso=now)
 
 
 def run_chunk(
@@ -227,12 +220,7 @@ def run_chunk(
     """Filter one chunk of packed frames (and their keypoints, None without) in one scan,
     padded frames masked by `valid`. With two arms, `state` and `scene` are stacked per arm
     and so are the estimates and diagnostics: (chunk, arms, K, 3) and (chunk, arms, K)."""
-    if static.torso:
-        step = partial(step_body, scenes=scene, static=static)
-    elif static.arms == 1:
-        step = make_filter(scene, static).step
-    else:
-        step = partial(step_arms, scenes=scene, static=static)
+    step = partial(step_body if static.torso else step_arms, scenes=scene, static=static)
     return scan_frames(step, key, state, Observation(frames, keypoints), frame_indices, valid)
 
 
@@ -245,16 +233,20 @@ def step_arms(
     static: Static,
     anchors: Float[Array, "arms 2 3"] | None = None,
 ) -> tuple[FilterState, StepInfo]:
-    """One frame of each arm in turn, each filtered on its own from its own scene.
+    """One frame of each arm in turn, each filtered on its own from its own scene (one arm:
+    its filter's step itself).
 
-    A `lax.map` over the arms, not a `vmap`: the filter's branches (resampling, recovery)
-    stay branches, and one arm's step is compiled once. The first arm uses the frame's key
-    (the draws of a run of that arm alone, though not its track bit for bit: the map's
-    body compiles apart, and a particle filter amplifies last-bit differences), arm a > 0
-    `fold_in(key, a)`. Each arm reads its own detections as the sequence's arm and the
-    other arm's as the other; with a tracked torso, each its shoulder's place on it
-    (`anchors`).
+    With two arms, a `lax.map` over the arms, not a `vmap`: the filter's branches
+    (resampling, recovery) stay branches, and one arm's step is compiled once. The first
+    arm uses the frame's key (the draws of a run of that arm alone, though not its track
+    bit for bit: the map's body compiles apart, and a particle filter amplifies last-bit
+    differences), arm a > 0 `fold_in(key, a)`. Each arm reads its own detections as the
+    sequence's arm and the other arm's as the other; with a tracked torso, each its
+    shoulder's place on it (`anchors`).
     """
+    if static.arms == 1:
+        arm_obs = obs if anchors is None else arm_observation(obs, 0, anchors[0])
+        return make_filter(scenes, static).step(key, states, arm_obs)
     keys = jnp.stack([key] + [jax.random.fold_in(key, a) for a in range(1, static.arms)])
 
     def one(inputs):
