@@ -18,6 +18,18 @@ def sides(arm: str = "right") -> tuple[str, ...]:
     return ("right", "left") if arm == "both" else (arm,)
 
 
+def other_arm(arm: str) -> str:
+    """The other side of a one-arm sequence's arm ("left" for "right", and back)."""
+    return "left" if arm == "right" else "right"
+
+
+def torso_names(arm: str = "right") -> tuple[str, ...]:
+    """The torso's point slots for `arm` (`hjm_jax.body.torso`): the sequence's (first)
+    arm's shoulder, the other shoulder, the neck, the pelvis."""
+    first = sides(arm)[0]
+    return (f"{first}_shoulder", f"{other_arm(first)}_shoulder", "neck", "pelvis")
+
+
 def joint_names(arm: str = "right") -> tuple[str, ...]:
     """`right_shoulder, right_elbow, right_wrist` (or `left_...`; for "both" the right
     arm's three, then the left's)."""

@@ -4,7 +4,7 @@ A torso pose is six numbers, a centre c (mm) and a rotation vector w (rad, Rodri
 torso's points, known at frame 0, are at `c + R(w) (p0 - c0)`, c0 the mean of the points
 known at frame 0, so the pose at frame 0 is (c0, 0). Its points are four slots: this arm's
 shoulder (the first arm's, with both arms), the other shoulder, the neck and the pelvis;
-init.json gives the ones it has (`TORSO_SLOTS`), the others are masked.
+init.json gives the ones it has (`joints.torso_names`), the others are masked.
 
 `TorsoModel` is a `ChainModel` of one joint, run through the HJM filter before the arms:
 its particles drift by the torso's last motion (damped) plus a random walk in both the
@@ -30,9 +30,9 @@ from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import JointContext, Scored, weighted_mean
 from hjm_jax.settings import Histogram, Torso
 
-# The torso's point slots, relative to the sequence's (first) arm.
-TORSO_SLOTS = ("shoulder", "other_shoulder", "neck", "pelvis")
-SHOULDER, OTHER_SHOULDER, NECK, PELVIS = range(4)
+# The torso's point slots (`joints.torso_names`): the sequence's (first) arm's shoulder, the
+# other shoulder, the neck, the pelvis.
+NECK, PELVIS = 2, 3
 # The body rectangle's samples: along the spine, across it.
 ALONG, ACROSS = 12, 6
 

@@ -20,7 +20,7 @@ from typing import IO, Any
 import numpy as np
 
 from hjm_jax.errors import InputError
-from hjm_jax.joints import joint_names
+from hjm_jax.joints import joint_names, torso_names
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -91,18 +91,16 @@ def pose_from_init(data: Any, arm: str = "right", where: str = "init") -> np.nda
 
 
 def torso_from_init(data: Any, arm: str = "right", where: str = "init") -> tuple:
-    """(points (4, 3), known (4,)) of the torso's slots (`hjm_jax.body.torso.TORSO_SLOTS`:
-    the sequence's first arm's shoulder, the other shoulder, `neck`, `pelvis`) from
-    init.json's dict; a pose array gives the shoulders alone. Validated like the joints."""
+    """(points (4, 3), known (4,)) of the torso's slots (`joints.torso_names`: the
+    sequence's first arm's shoulder, the other shoulder, `neck`, `pelvis`) from init.json's
+    dict; a pose array gives the shoulders alone. Validated like the joints."""
     pose = pose_from_init(data, arm, where)
     points, known = np.zeros((4, 3)), np.zeros(4, bool)
     points[0], known[0] = pose[0], True
     if arm == "both":
         points[1], known[1] = pose[3], True
-    other = {"right": "left", "left": "right", "both": None}[arm]
-    names = [(1, f"{other}_shoulder")] if other else []
-    for slot, name in [*names, (2, "neck"), (3, "pelvis")]:
-        if not isinstance(data, dict) or name not in data:
+    for slot, name in enumerate(torso_names(arm)):
+        if known[slot] or not isinstance(data, dict) or name not in data:
             continue
         try:
             value = np.asarray(data[name], dtype=np.float64)

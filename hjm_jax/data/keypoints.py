@@ -23,7 +23,7 @@ import numpy as np
 
 from hjm_jax.data.files import natural_key, read_csv_rows
 from hjm_jax.errors import InputError
-from hjm_jax.joints import JOINTS
+from hjm_jax.joints import JOINTS, other_arm
 
 # People kept per frame (the most confident arms); the filter picks, per frame and view,
 # the one whose arm lies nearest the tracked arm. Fixed, so every sequence with keypoints
@@ -44,10 +44,6 @@ SKELETON_OF_COUNT = {
     25: "body25",
     33: "mediapipe",
 }
-
-
-def other_arm(arm: str) -> str:
-    return "left" if arm == "right" else "right"
 
 
 def keypoint_columns(arm: str) -> list[str]:

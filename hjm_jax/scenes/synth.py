@@ -17,10 +17,10 @@ import numpy as np
 
 from hjm_jax.data.calibration import Camera, camera_from_dict, project_points
 from hjm_jax.data.files import check_output_folder, umask_mode, write_joint_csv
-from hjm_jax.data.keypoints import other_arm, write_keypoints_csv, write_openpose_folder
+from hjm_jax.data.keypoints import write_keypoints_csv, write_openpose_folder
 from hjm_jax.data.opencv import cv2
 from hjm_jax.errors import InputError
-from hjm_jax.joints import joint_names, sides
+from hjm_jax.joints import joint_names, other_arm, sides, torso_names
 from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import (
     Look,
@@ -291,7 +291,7 @@ def synthesise(
                 write_keypoints(d, cam, body, first, keypoints, rng, detector_model)
         init = {n: truth[0, j].tolist() for j, n in enumerate(joint_names(arm))}
         # The torso's points at frame 0 beside the arm (a tracked torso hangs the arm on them).
-        for name in (f"{other_arm(first)}_shoulder", "neck", "pelvis"):
+        for name in torso_names(first)[1:]:
             init.setdefault(name, body[name][0].tolist())
         (tmp / "init.json").write_text(json.dumps(init, indent=1) + "\n")
         write_joint_csv(tmp / "truth.csv", truth, arm)

@@ -27,7 +27,7 @@ from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
 from hjm_jax.errors import HJMWarning, InputError
 from hjm_jax.filters import smoother
-from hjm_jax.joints import sides
+from hjm_jax.joints import sides, torso_names
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import RunOptions
 
@@ -258,13 +258,6 @@ def drive(
         for b, s in enumerate(seqs)
         if s is not None
     ]
-
-
-def torso_names(arm: str) -> list[str]:
-    """The names of the torso's point slots (`hjm_jax.body.torso.TORSO_SLOTS`) for `arm`."""
-    first = sides(arm)[0]
-    other = "left" if first == "right" else "right"
-    return [f"{first}_shoulder", f"{other}_shoulder", "neck", "pelvis"]
 
 
 def tracks_torso(seq: Sequence, options: RunOptions) -> bool:
