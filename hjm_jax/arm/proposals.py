@@ -73,8 +73,7 @@ def image_mixture(
     log_g = seeding.log_density(camera, win, centre, mixed)
     share = proposal.image_fraction
     log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
-    zeros = jnp.zeros(x.shape[0], x.dtype)
-    return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)
+    return _unless_unusable(usable, x, mixed, log_ratio)
 
 
 def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g):
@@ -86,8 +85,19 @@ def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g):
         wide_tril = proposal.wide_std * jnp.eye(3, dtype=mixed.dtype)
         log_w = seeding.log_dynamics_density(mixed, means, centre, radius, wide_tril)
         log_p = jnp.logaddexp(jnp.log1p(-wide) + log_p, jnp.log(wide) + log_w)
-    log_q = jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
-    return log_p - log_q
+    return _against_mixture(log_p, log_g, share)
+
+
+def _against_mixture(log_p, log_g, share):
+    """log(p / q) for q the mixture of p and, for a share `share`, a density g."""
+    return log_p - jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
+
+
+def _unless_unusable(usable, x, mixed, log_ratio):
+    """The mixture's particles and log-ratios, or `x` unchanged and zeros where the draw
+    could not be made."""
+    zeros = jnp.zeros(x.shape[0], x.dtype)
+    return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)
 
 
 def keypoint_mixture(
@@ -117,8 +127,7 @@ def keypoint_mixture(
     share = proposal.keypoint_fraction
     log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
     usable = detection[2] > 0
-    zeros = jnp.zeros(x.shape[0], x.dtype)
-    return jnp.where(usable, mixed, x), jnp.where(usable, log_ratio, zeros)
+    return _unless_unusable(usable, x, mixed, log_ratio)
 
 
 def ray_mixture(
@@ -146,8 +155,5 @@ def ray_mixture(
     mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
     log_p = seeding.log_gaussian_mixture(mixed, means, tril)
     log_g = seeding.ray_log_density(camera, uv, std_px, depth, depth_std, mixed)
-    share = proposal.keypoint_fraction
-    log_q = jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
-    usable = detection[2] > 0
-    zeros = jnp.zeros(x.shape[0], x.dtype)
-    return jnp.where(usable, mixed, x), jnp.where(usable, log_p - log_q, zeros)
+    log_ratio = _against_mixture(log_p, log_g, proposal.keypoint_fraction)
+    return _unless_unusable(detection[2] > 0, x, mixed, log_ratio)

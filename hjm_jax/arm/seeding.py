@@ -265,10 +265,19 @@ def keypoint_log_density(
     """Log density (per mm^2 of the sphere) of `keypoint_draw` at points on the sphere: the
     pixel's Gaussian times the image area per sphere area, halved for the branch (the
     far-side rays that miss the sphere are left out: a small share at a keypoint's std)."""
+    return (
+        _log_pixel(camera, detection, std_px, points)
+        + _log_area(camera, centre, points)
+        - jnp.log(2.0)
+    )
+
+
+def _log_pixel(camera: Camera, detection, std_px, points) -> Float[Array, " points"]:
+    """Log density (per px^2) of a Gaussian of `std_px` about the detection, at the points'
+    projections."""
     uv, _ = jax.vmap(project, (None, 0))(camera, points)
     d2 = jnp.sum((uv - detection) ** 2, -1)
-    log_pixel = -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
-    return log_pixel + _log_area(camera, centre, points) - jnp.log(2.0)
+    return -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
 
 
 def ray_draw(
@@ -305,10 +314,8 @@ def ray_log_density(
     """Log density (per mm^3) of `ray_draw` at `points`: the pixel's Gaussian times the
     depth's, times the pixels and depth per unit volume, fx fy / z^2 (a pinhole's; the
     distortion's own Jacobian is left out, close to 1 near the detection)."""
-    uv, _ = jax.vmap(project, (None, 0))(camera, points)
     z = jnp.maximum(points @ camera.R[2] + camera.t[2], 1.0)
-    d2 = jnp.sum((uv - detection) ** 2, -1)
-    log_pixel = -0.5 * d2 / (std_px * std_px) - jnp.log(2.0 * jnp.pi * std_px * std_px)
+    log_pixel = _log_pixel(camera, detection, std_px, points)
     dz = (z - depth) / depth_std
     log_depth = -0.5 * dz * dz - jnp.log(jnp.sqrt(2.0 * jnp.pi) * depth_std)
     return log_pixel + log_depth + jnp.log(camera.K[0, 0] * camera.K[1, 1]) - 2.0 * jnp.log(z)
