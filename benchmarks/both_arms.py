@@ -58,6 +58,11 @@ def errors(cam, joints, truth) -> tuple[np.ndarray, np.ndarray]:
     return mm, px[1:].mean(0)
 
 
+def cells(mm, px) -> str:
+    """Table cells "mm / px" of each joint."""
+    return " | ".join(f"{a:.0f} mm {b:.1f} px" for a, b in zip(mm, px, strict=True))
+
+
 def accuracy(folder: Path) -> dict:
     """{"both", "alone", "still"}: (mm (6,), px (6,)) of each way of tracking."""
     seq = hjm.load_sequence(folder, arm="both")
@@ -105,15 +110,11 @@ def main(argv=None) -> None:
                 folder = render(path, views, seed, args.frames)
                 for way, (mm, px) in accuracy(folder).items():
                     rows[way].append((mm, px))
-                    cells = " | ".join(
-                        f"{a:.0f} mm {b:.1f} px" for a, b in zip(mm, px, strict=True)
-                    )
-                    print(f"| {folder.name} | {way} | {cells} |", flush=True)
+                    print(f"| {folder.name} | {way} | {cells(mm, px)} |", flush=True)
         for way, got in rows.items():
             mm = np.mean([g[0] for g in got], 0)
             px = np.mean([g[1] for g in got], 0)
-            cells = " | ".join(f"{a:.0f} mm {b:.1f} px" for a, b in zip(mm, px, strict=True))
-            print(f"| mean of {len(got)} | {way} | {cells} |")
+            print(f"| mean of {len(got)} | {way} | {cells(mm, px)} |")
         c = cost(render(files[0], views, 0, max(args.frames, FRAMES + 1)))
         (b, bl, bh), (r, rl, rh) = c["both"], c["right"]
         print(

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from both_arms import errors, render
+from both_arms import cells, errors, render
 from cost import FRAMES
 from run import chunk_timer, machine
 
@@ -64,10 +64,6 @@ def cost(folder: Path, arm: str, repeats: int = 5) -> dict:
         for use in WAYS:
             runs[use].append(1000 * timers[use]() / FRAMES)
     return {u: (float(np.median(r)), min(r), max(r)) for u, r in runs.items()}
-
-
-def cells(mm, px) -> str:
-    return " | ".join(f"{a:.0f} mm {b:.1f} px" for a, b in zip(mm, px, strict=True))
 
 
 def main(argv=None) -> None:
