@@ -180,7 +180,9 @@ def drive(
     plates = [p if s is not None else lead_plates for p, s in zip(own, seqs, strict=True)]
     timing["plates_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    torsos = [tuple(map(projection.on_device, s.torso_points())) for s in filled]
+    torsos = [None] * num  # the torso's points at frame 0, on the device where it is tracked
+    if with_torso:
+        torsos = [tuple(map(projection.on_device, s.torso_points())) for s in filled]
     scene, state, keys = devices.start(
         frame0,
         cameras,
@@ -188,7 +190,7 @@ def drive(
         weights,
         traced,
         plates,
-        torsos if with_torso else [None] * num,
+        torsos,
         jax.random.PRNGKey(options.seed),
         static,
     )
