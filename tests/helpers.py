@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import os
@@ -74,6 +75,29 @@ def count_compiles():
     finally:
         jax.monitoring.unregister_event_duration_listener(compiled)
         jax.monitoring.unregister_event_listener(loaded)
+
+
+@contextlib.contextmanager
+def program_events():
+    """Per program name, how often it was lowered ("lower") and compiled by XLA ("compile")
+    inside the block: `with program_events() as ev: ...; ev["lower"]["jit(run_chunk)"]`.
+    Lowering always precedes a compilation or a load from the persistent cache, so a
+    program asked for twice with different argument shapes is lowered twice."""
+    events = {"lower": collections.Counter(), "compile": collections.Counter()}
+    names = {
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+        "/jax/core/compile/backend_compile_duration": "compile",
+    }
+
+    def seen(event, duration, **kwargs):
+        if event in names:
+            events[names[event]][kwargs.get("fun_name", "")] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(seen)
+    try:
+        yield events
+    finally:
+        jax.monitoring.unregister_event_duration_listener(seen)
 
 
 def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import rendered_sequence, swing_motion
+from helpers import program_events, rendered_sequence, swing_motion
 
 import hjm_jax as hjm
 from hjm_jax.arm import seeding
@@ -505,6 +505,17 @@ def test_the_naive_filter_and_batches_use_keypoints_too(detected):
     alone = [hjm.track(s, particles=30) for s in (clean, clean.without_keypoints())]
     for b, a in zip(both, alone, strict=True):
         np.testing.assert_array_equal(b.joints, a.joints)
+
+
+def test_a_first_track_with_keypoints_lowers_each_program_once(detected):
+    """As without keypoints (test_tracking): the chunk program compiled ahead takes the
+    chunk's keypoints as the track passes them (N = 23: programs no other test compiles)."""
+    frames, cam, truth, uv, ouv = detected
+    seq = _with(frames, cam, truth, _keypoints(uv, ouv))
+    with program_events() as events:
+        hjm.track(seq, particles=23)
+    assert events["lower"]["jit(start)"] == 1, events
+    assert events["lower"]["jit(run_chunk)"] == 1, events
 
 
 def test_tracking_works_with_jax_64_bit_mode_on(tmp_path):

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import count_compiles, rendered_sequence
+from helpers import count_compiles, program_events, rendered_sequence
 
 import hjm_jax as hjm
 
@@ -91,6 +91,23 @@ def test_no_recompilation_same_shapes_or_other_length(seq, scene_sequence):
         hjm.track(seq, particles=40, root="fixed", seed=1)
         hjm.track(shorter, particles=40, root="fixed", seed=2)
     assert n[0] == 0
+
+
+def test_the_first_track_lowers_each_program_once(seq):
+    """The chunk program is traced from the start program's output shapes and compiled on a
+    host thread while the start compiles and runs (`stream._OneDevice`); the track's own
+    calls must then find both compiled. A chunk input whose shape, dtype or placement
+    differed from what was compiled ahead would lower and compile the program again.
+    (N = 37: programs no other test compiles.)"""
+    with program_events() as events:
+        first = hjm.track(seq, particles=37, root="tracked")
+    assert events["lower"]["jit(start)"] == 1, events
+    assert events["lower"]["jit(run_chunk)"] == 1, events
+    assert events["compile"]["jit(run_chunk)"] <= 1, events  # 0: loaded from the cache
+    with program_events() as events:
+        again = hjm.track(seq, particles=37, root="tracked")
+    assert not events["lower"] and not events["compile"], events
+    np.testing.assert_array_equal(first.joints, again.joints)
 
 
 def test_info_diagnostics(seq, tmp_path):

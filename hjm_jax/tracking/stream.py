@@ -36,12 +36,30 @@ class Stopped(Exception):
     """A stream stopped early because another one failed or was interrupted."""
 
 
+# Programs compile on these host threads while the host goes on (XLA releases the GIL).
+_compiler = ThreadPoolExecutor(2, thread_name_prefix="hjm-compile")
+
+
+def _shape_of(x) -> jax.ShapeDtypeStruct:
+    """An argument's shape and dtype alone, as the programs see an uncommitted array."""
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
+
+
 class _OneDevice:
     """One sequence through the single-sequence programs; its results come as a list of one
-    device's, as `_Sharded`'s do, and gain their batch axis of 1 in `collect`."""
+    device's, as `_Sharded`'s do, and gain their batch axis of 1 in `collect`.
 
-    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static):
-        scene, state = programs.start_jit(
+    The first call's compilation is pipelined: the start program is traced, then compiled on
+    a host thread while the chunk program is traced from the start's output shapes and
+    compiled on another, so the start's compilation, its run and the first chunk's decoding
+    happen during the chunk program's (docs/records/2026-12-20-first-call-pipelined.md). The
+    programs' own calls then find them compiled; nothing about the results changes."""
+
+    def __init__(self):
+        self.chunk_compiled = None
+
+    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static, ahead):
+        args = (
             jax.device_put(frame0[0, 0]),
             cameras[0],
             poses[0],
@@ -49,11 +67,21 @@ class _OneDevice:
             traced,
             plates[0],
             torsos[0],
-            static=static,
         )
+        if ahead is not None:  # the shapes of a chunk's (frames, keypoints, ts, valid)
+            start = programs.start_jit.trace(*args, static=static)
+            start_compiled = _compiler.submit(start.lower().compile)
+            scene, state = jax.tree.map(_shape_of, start.out_info)
+            chunk = programs.run_chunk_jit.trace(key, state, *ahead, scene, static=static)
+            self.chunk_compiled = _compiler.submit(chunk.lower().compile)
+            start_compiled.result()
+        scene, state = programs.start_jit(*args, static=static)
         return scene, state, key
 
     def run(self, key, state, frames, keypoints, ts, valid, scene, static):
+        if self.chunk_compiled is not None:
+            self.chunk_compiled.result()
+            self.chunk_compiled = None
         kp = None if keypoints is None else keypoints[0]
         state, out = programs.run_chunk_jit(
             key, state, jax.device_put(frames[0]), kp, ts[0], valid[0], scene, static=static
@@ -71,7 +99,8 @@ class _Sharded:
     def __init__(self):
         self.devices = jax.local_devices()
 
-    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static):
+    def start(self, frame0, cameras, poses, weights, traced, plates, torsos, key, static, ahead):
+        del ahead  # each device compiles its programs at their first call
         scenes, states = [], []
         for b, device in enumerate(self.devices[: len(cameras)]):
             put = lambda x, device=device: jax.device_put(x, device)  # noqa: E731
@@ -183,6 +212,17 @@ def drive(
     torsos = [None] * num  # the torso's points at frame 0, on the device where it is tracked
     if with_torso:
         torsos = [tuple(map(projection.on_device, s.torso_points())) for s in filled]
+    lengths = np.array([s.num_frames if s is not None else 0 for s in seqs])
+    ahead = None  # what a chunk's inputs look like, for the chunk program to compile early
+    if lengths.max() > 1:
+        ahead = (
+            jax.ShapeDtypeStruct((chunk, views, height, width), np.uint32),
+            jax.ShapeDtypeStruct((chunk, *lead.keypoint_chunk(0, 1).shape[1:]), np.float32)
+            if with_keypoints
+            else None,
+            jax.ShapeDtypeStruct((chunk,), np.int32),
+            jax.ShapeDtypeStruct((chunk,), np.bool_),
+        )
     scene, state, keys = devices.start(
         frame0,
         cameras,
@@ -193,12 +233,12 @@ def drive(
         torsos,
         jax.random.PRNGKey(options.seed),
         static,
+        ahead,
     )
     jax.block_until_ready(state)
     timing["filter_s"] += time.perf_counter() - t0
     if progress:
         progress(len(real))
-    lengths = np.array([s.num_frames if s is not None else 0 for s in seqs])
     estimates, infos = [], []
 
     def collect(pending):
