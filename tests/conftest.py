@@ -12,7 +12,8 @@ os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
 # (and the command lines they start, which inherit the variable) compile with LLVM at -O1 and
 # without XLA's CPU fusion emitters: the same programs in about a third of the compilation
 # time, the frames about as fast, results the same up to last-bit rounding (measured:
-# README, Tests). The package keeps XLA's defaults; HJM_TEST_XLA_DEFAULTS=1 tests with them.
+# docs/testing.md). The package compiles its programs at XLA's defaults but for the fusion
+# emitters (`tracking.programs.COMPILER_OPTIONS`); HJM_TEST_XLA_DEFAULTS=1 tests with that.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 XLA_DEFAULTS = bool(os.environ.get("HJM_TEST_XLA_DEFAULTS"))
 if not XLA_DEFAULTS:

@@ -257,13 +257,15 @@ def step_arms(
     return lax.map(one, (jnp.arange(static.arms), keys, states, scenes, anchors))
 
 
-# The start runs once per sequence, on one frame: it is compiled without XLA's CPU fusion
-# emitters, which shortens its compilation for the same numbers bit for bit. The chunk
-# program keeps them: without, it compiles a little faster but runs slower per frame
-# (docs/records/2026-12-16-cost-and-first-call-history.md).
-START_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-start_jit = jax.jit(start, static_argnames="static", compiler_options=START_COMPILER_OPTIONS)
-run_chunk_jit = jax.jit(run_chunk, static_argnames="static", donate_argnames="state")
+# Both programs compile without XLA's CPU fusion emitters: the chunk program then compiles in
+# about 60 % of the time (2.1-2.8 s instead of 3.5-5.3 s at the defaults with one view) and
+# runs 10-40 % slower per frame (within both budgets). The first call's budget is the one the
+# emitters would miss (docs/records/2026-12-20-first-call-pipelined.md).
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+start_jit = jax.jit(start, static_argnames="static", compiler_options=COMPILER_OPTIONS)
+run_chunk_jit = jax.jit(
+    run_chunk, static_argnames="static", donate_argnames="state", compiler_options=COMPILER_OPTIONS
+)
 
 
 @functools.cache
