@@ -448,8 +448,8 @@ class ArmModel:
         """(T, V) weights of the factor's terms in every view at `pose` (`view_weighting`),
         from the sequence's view weights."""
         scene = self.scene
-        if self.settings.likelihood.view_weighting == "none":
-            return self._gated(which, scene.view_weights)
+        if self.settings.likelihood.view_weighting == "none" or self.one_view:
+            return self._gated(which, scene.view_weights)  # as `share_views` gives one view
         seen = view_visibility(
             self.settings.regions,
             self._terms(which),
