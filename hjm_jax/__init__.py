@@ -15,6 +15,7 @@ from hjm_jax.data.track import Track
 from hjm_jax.errors import InputError
 from hjm_jax.settings import (
     Appearance,
+    Compile,
     Dynamics,
     Estimator,
     Histogram,
@@ -46,6 +47,7 @@ _LAZY = {
 
 __all__ = [
     "Appearance",
+    "Compile",
     "Camera",
     "Dynamics",
     "Estimator",

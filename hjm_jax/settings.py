@@ -476,6 +476,16 @@ class Resampling(NamedTuple):
     threshold: float = 1.0
 
 
+class Compile(NamedTuple):
+    """How the chunk program is compiled. `fast_frames`: with XLA's CPU fusion emitters, the
+    frames run about 10-45 % faster and the first call compiles about 1.5-2 s longer
+    (measured: docs/records/2026-12-20-first-call-pipelined.md); worth it for long videos and
+    batches, whose compilation the command line's cache keeps. The tracks differ from those
+    without by rounding (a particle filter's random paths then part), not in accuracy."""
+
+    fast_frames: bool = False
+
+
 COMPONENTS = {
     "dynamics": Dynamics,
     "proposal": Proposal,
@@ -489,6 +499,7 @@ COMPONENTS = {
     "resampling": Resampling,
     "recovery": Recovery,
     "torso": Torso,
+    "compile": Compile,
 }
 
 # The flat names of earlier versions' settings (and files): name -> (component, field).
@@ -572,6 +583,7 @@ class _Components(NamedTuple):
     resampling: Resampling = Resampling()
     recovery: Recovery = Recovery()
     torso: Torso = Torso()
+    compile: Compile = Compile()
     block_size: int = 4096  # the naive filter scores its N^K particles in blocks of this many
 
 
@@ -630,6 +642,8 @@ class Settings(_Components):
         _one_of("likelihood.view_weighting", lk.view_weighting, VIEW_WEIGHTINGS)
         _one_of("proposal.shape", p.shape, PROPOSALS)
         _one_of("torso.use", self.torso.use, TORSO_USES)
+        if not isinstance(self.compile.fast_frames, bool):
+            raise InputError("settings.compile.fast_frames: must be true or false")
         if min(p.motion_gain, p.motion_along, p.motion_depth) < 0 or not p.motion_max > 0:
             raise InputError(
                 "settings.proposal.motion_gain, motion_along and motion_depth must be at "

@@ -26,6 +26,7 @@ def test_every_field_round_trips_through_toml(tmp_path):
         estimator="mean",
         likelihood_scale=7.5,
         recovery=Recovery(after=5, growth=2.0),
+        compile=hjm.Compile(fast_frames=True),
         terms=(
             TERMS["upper_arm"],
             TERMS["forearm"],

@@ -110,6 +110,27 @@ def test_the_first_track_lowers_each_program_once(seq):
     np.testing.assert_array_equal(first.joints, again.joints)
 
 
+def test_fast_frames_compiles_the_chunk_program_with_the_fusion_emitters(seq):
+    """`Compile.fast_frames` runs the chunk program compiled with XLA's fusion emitters (the
+    other of `programs.run_chunk_jit`'s two): a track as accurate as the default's (the
+    bounds of test_accuracy_over_motions_and_seeds), rounded differently from it (so the
+    option acts), the same track again on a second call."""
+    from hjm_jax.tracking import programs
+
+    fast = hjm.Settings(compile=hjm.Compile(fast_frames=True))
+    emitters = programs.run_chunk_jit._jits[True]
+    before = emitters._cache_size()
+    got = hjm.track(seq, particles=100, root="fixed", settings=fast)
+    assert emitters._cache_size() == before + 1
+    plain = hjm.track(seq, particles=100, root="fixed")
+    assert not np.array_equal(got.joints, plain.joints)
+    elbow, wrist = (_error(got, seq.truth, j) for j in ("right_elbow", "right_wrist"))
+    assert elbow <= 23.0 and wrist <= 54.0, (elbow, wrist)
+    np.testing.assert_array_equal(
+        hjm.track(seq, particles=100, root="fixed", settings=fast).joints, got.joints
+    )
+
+
 def test_info_diagnostics(seq, tmp_path):
     track = hjm.track(seq, particles=60, root="tracked")
     info = track.info

@@ -258,14 +258,38 @@ def step_arms(
 
 
 # Both programs compile without XLA's CPU fusion emitters: the chunk program then compiles in
-# about 60 % of the time (2.1-2.8 s instead of 3.5-5.3 s at the defaults with one view) and
-# runs 10-40 % slower per frame (within both budgets). The first call's budget is the one the
-# emitters would miss (docs/records/2026-12-20-first-call-pipelined.md).
+# about 60 % of the time (3.6 s instead of 5.3 at the defaults with one view) and runs 10-45 %
+# slower per frame, within both budgets; the first call's budget is the one the emitters
+# would miss. `Compile.fast_frames` keeps them for the chunk program
+# (docs/records/2026-12-20-first-call-pipelined.md).
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+FAST_FRAMES_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
 start_jit = jax.jit(start, static_argnames="static", compiler_options=COMPILER_OPTIONS)
-run_chunk_jit = jax.jit(
-    run_chunk, static_argnames="static", donate_argnames="state", compiler_options=COMPILER_OPTIONS
-)
+
+
+class _ChunkProgram:
+    """`run_chunk` jitted twice, without and with the fusion emitters, each used as
+    `static.settings.compile.fast_frames` asks; called and traced as the jitted function."""
+
+    def __init__(self):
+        def jit(options):
+            return jax.jit(
+                run_chunk,
+                static_argnames="static",
+                donate_argnames="state",
+                compiler_options=options,
+            )
+
+        self._jits = {False: jit(COMPILER_OPTIONS), True: jit(FAST_FRAMES_OPTIONS)}
+
+    def __call__(self, *args, static: Static, **kwargs):
+        return self._jits[static.settings.compile.fast_frames](*args, static=static, **kwargs)
+
+    def trace(self, *args, static: Static, **kwargs):
+        return self._jits[static.settings.compile.fast_frames].trace(*args, static=static, **kwargs)
+
+
+run_chunk_jit = _ChunkProgram()
 
 
 @functools.cache
