@@ -75,6 +75,130 @@ def test_view_scores_are_each_views_own_scores_weighted(three_views):
         assert reduced[i] == pytest.approx(want, abs=1e-5)
 
 
+def _rgb(packed):
+    """(H, W, 3) float64 channels of a packed (H, W) uint32 frame."""
+    words = np.asarray(packed).astype(np.int64)
+    return np.stack([(words >> shift) & 255 for shift in (0, 8, 16)], -1).astype(np.float64)
+
+
+def _inside(rgb, x, y):
+    h, w = rgb.shape[:2]
+    return 0 <= x <= w - 1 and 0 <= y <= h - 1
+
+
+def _nearest(rgb, x, y):
+    h, w = rgb.shape[:2]
+    return rgb[int(np.round(np.clip(y, 0, h - 1))), int(np.round(np.clip(x, 0, w - 1)))]
+
+
+def _bilinear(rgb, x, y):
+    h, w = rgb.shape[:2]
+    x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    x0, y0 = int(np.floor(x)), int(np.floor(y))
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    top = rgb[y0, x0] * (1 - fx) + rgb[y0, x1] * fx
+    bottom = rgb[y1, x0] * (1 - fx) + rgb[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _hist_by_hand(rgb, xs, ys, ws, bins):
+    """The hard joint-RGB histogram of the pixels nearest the samples inside the view, a
+    loop over samples, normalised."""
+    hist = np.zeros((bins, bins, bins))
+    for x, y, w in zip(xs, ys, ws, strict=True):
+        if _inside(rgb, x, y):
+            r, g, b = (int(c) * bins // 256 for c in _nearest(rgb, x, y))
+            hist[r, g, b] += w
+    return hist.ravel() / hist.sum()
+
+
+def _by_hand(settings, term, ref, rgb, cam, pose, pose0, widths):
+    """One term's score in one view at `pose`, outside the model's scoring: the package's
+    region geometry (its samplers, checked in test_regions) at the NumPy projection, the
+    pixels read, histogrammed and compared in float64 loops; the flexion prior in NumPy."""
+    from hjm_jax.data.calibration import project_points
+
+    r = settings.regions
+    if term.region == "flexion":
+        upper, fore = pose[1] - pose[0], pose[2] - pose[1]
+        cos = upper @ fore / np.sqrt((upper @ upper) * (fore @ fore))
+        flexion = np.arccos(np.clip(cos, -1 + 1e-6, 1 - 1e-6))
+        return max(flexion - np.deg2rad(settings.likelihood.max_flexion), 0.0)
+
+    def points(t, at, density=1):
+        uv, visible = project_points(cam, at)
+        assert visible.all()
+        uv = jnp.asarray(uv[np.asarray(t.joints)], jnp.float32)
+        width = widths[regions.limb_of(t)]
+        if t.region == "edges":
+            return [np.asarray(a, np.float64) for a in regions.edge_points(r, uv, width)]
+        sampled = regions.SAMPLERS[t.region](r, uv, width, density)
+        return [np.asarray(a, np.float64) for a in sampled]
+
+    if term.region == "edges":
+        inner, outer = points(term, pose)
+        diffs = [
+            np.linalg.norm(_nearest(rgb, *a) - _nearest(rgb, *b)) / (255 * np.sqrt(3))
+            for a, b in zip(inner, outer, strict=True)
+            if _inside(rgb, *a) and _inside(rgb, *b)
+        ]
+        return np.mean(diffs) if diffs else 0.0
+    if term.region == "template":
+        xs, ys, kernel = points(term, pose)
+        xs0, ys0, _ = points(ref, pose0)
+        total = match = 0.0
+        for x, y, x0, y0, k in zip(xs, ys, xs0, ys0, kernel, strict=True):
+            if _inside(rgb, x, y) and _inside(rgb, x0, y0):
+                d2 = np.sum((_bilinear(rgb, x, y) - _bilinear(rgb, x0, y0)) ** 2)
+                match += k * np.exp(-0.5 * d2 / settings.likelihood.template_std**2)
+                total += k
+        return match / total if total > 0 else 0.0
+    bins = settings.histogram.bins
+    now = _hist_by_hand(rgb, *points(term, pose), bins)
+    # The references are sampled REFERENCE_DENSITY times more densely (along and across).
+    then = _hist_by_hand(rgb, *points(ref, pose0, regions.REFERENCE_DENSITY), bins)
+    return np.sum(np.sqrt(now * then))
+
+
+def test_view_scores_against_each_views_terms_by_hand(three_views):
+    """Every term's score in each of three views (distinct cameras and images, references
+    from each view's frame 0) against the term scored by hand in that view alone: the
+    view's own projection, pixels, histogram loop and float64 Bhattacharyya; the template's
+    bilinear colours and match; the edges' contrast; the flexion prior. Nothing of the
+    model's scoring path is shared but the region geometry."""
+    frames, cams, truth = three_views
+    every_term = tuple(t._replace(max_views=0) for t in Settings().likelihood.terms)
+    s = Settings(width_with_depth_views=False, terms=every_term).validate()
+    rng = np.random.default_rng(7)
+    pose = truth[0] + rng.normal(0, 12, (3, 3))
+    model = _model(s, frames, cams, truth[0])
+    which = tuple(range(len(model.table.terms)))
+    assert {t.region for t in model.table.terms} == {
+        "limb",
+        "disc",
+        "beyond",
+        "template",
+        "edges",
+        "flexion",
+    }
+    dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
+    got = np.asarray(
+        jax.jit(lambda p: model._view_scores(which, p, frames, dyn))(jnp.asarray(pose, jnp.float32))
+    )
+    widths = np.asarray(model.scene.geometry.widths)
+    assert np.ptp(widths[:, 0]) > 0.5  # the views see the arm at different sizes
+    by_name = {t.name: t for t in s.likelihood.terms}
+    for v, cam in enumerate(cams):
+        rgb = _rgb(frames[v])
+        for i, t in enumerate(model.table.terms):
+            ref = by_name[t.reference] if t.reference else t
+            want = _by_hand(s, t, ref, rgb, cam, pose, truth[0], widths[v])
+            assert got[i, v] == pytest.approx(want, abs=2e-4), (t.name, v)
+    # The views differ: a view's scores are not another's.
+    assert np.abs(got[:, 0] - got[:, 1]).max() > 0.01 and np.abs(got[:, 1] - got[:, 2]).max() > 0.01
+
+
 def test_fold_against_its_formula_term_by_term():
     """The fold against a NumPy loop of its formula, log p = -scale (sum_sim w (V_w - s) +
     sum_pen w s) + sum_dens w s and similarity sum_sim w s / sum_sim w V_w, over the default
