@@ -6,14 +6,19 @@ measured in one process.
     python benchmarks/cost.py paper default    # those named
 
 One chunk of 64 frames of a realistic rendered sequence on the device (decoding apart);
-compile s is the first call (tracing and XLA, the start program and the chunk program);
-ms/frame is the median of 5 warm repeats, [min, max] beside it. Budgets: <= 5 ms/frame in
-one view, <= 16 with three, first call <= 5 s.
+ms/frame is the median of 5 warm repeats, [min, max] beside it. Compile s is the first call
+as a user meets it: in a fresh process, the first `hjm.track` of the sequence less a second
+one (its decoding and frames), so tracing, lowering and XLA's compilation of the start and
+chunk programs as the tracker pipelines them. Budgets: <= 5 ms/frame in one view, <= 16
+with three, first call <= 5 s.
 """
 
 from __future__ import annotations
 
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -28,6 +33,7 @@ _DEFAULT = hjm.Settings()
 CONFIGURATIONS = {
     "paper": hjm.Settings.paper(),
     "default": _DEFAULT,
+    "fast frames": _DEFAULT.replace(compile=hjm.Compile(fast_frames=True)),
     "views summed": _DEFAULT.replace(view_weighting="none"),
     "fixed proposal with image proposals (the former default)": _DEFAULT.replace(
         proposal="fixed", image_fraction=0.25
@@ -37,13 +43,34 @@ CONFIGURATIONS = {
 
 
 def measure(seq, settings, repeats=5):
-    """(compile s, [ms/frame per repeat]): the first call's start program and first chunk,
-    less one chunk's warm run time, and the warm repeats."""
+    """[ms/frame per repeat] of one chunk, warm."""
     packed = np.concatenate([c[:n] for n, c in seq.packed_chunks(FRAMES)])
-    start_s, once = chunk_timer(seq, packed, "hjm", 200, FRAMES, "tracked", settings)
-    first = once()
-    runs = [1000 * once() / FRAMES for _ in range(repeats)]
-    return start_s + first - np.median(runs) * FRAMES / 1000, runs
+    _, once = chunk_timer(seq, packed, "hjm", 200, FRAMES, "tracked", settings)
+    once()  # compiles
+    return [1000 * once() / FRAMES for _ in range(repeats)]
+
+
+def first_call(path: Path, name: str) -> float:
+    """The first call's compilation (s) in a fresh process: configuration `name` on the
+    sequence at `path`, its first `hjm.track` less its second."""
+    run = subprocess.run(
+        [sys.executable, __file__, "--first-call", str(path), name],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return float(run.stdout.split()[-1])
+
+
+def _first_call_here(path: str, name: str) -> None:
+    seq = hjm.load_sequence(path)
+    settings = CONFIGURATIONS[name]
+    times = []
+    for seed in (0, 1):
+        t0 = time.perf_counter()
+        hjm.track(seq, settings=settings, seed=seed)
+        times.append(time.perf_counter() - t0)
+    print(times[0] - times[1])
 
 
 def main(names=()) -> None:
@@ -54,7 +81,8 @@ def main(names=()) -> None:
         path = suite.render(root, "throw", 0, views, 180)
         seq = hjm.load_sequence(path)
         for name, settings in configs.items():
-            compile_s, runs = measure(seq, settings)
+            runs = measure(seq, settings)
+            compile_s = first_call(path, name)
             print(
                 f"| {views} | {name} | {np.median(runs):.2f} [{min(runs):.2f}, {max(runs):.2f}] "
                 f"| {compile_s:.1f} |",
@@ -63,6 +91,9 @@ def main(names=()) -> None:
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--first-call"]:
+        _first_call_here(*sys.argv[2:4])
+        sys.exit()
     print(f"| views | settings | ms/frame | compile s |  ({jax.__version__}, {sys.platform})")
     print("|---|---|---|---|")
     main(sys.argv[1:])
