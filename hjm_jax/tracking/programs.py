@@ -258,9 +258,9 @@ def step_arms(
 
 
 # Both programs compile without XLA's CPU fusion emitters: the chunk program then compiles in
-# about 60 % of the time (3.6 s instead of 5.3 at the defaults with one view) and runs 10-45 %
-# slower per frame, within both budgets; the first call's budget is the one the emitters
-# would miss. `Compile.fast_frames` keeps them for the chunk program
+# 60-75 % of the time (3.0-3.6 s instead of 4.0-5.3 at the defaults with one view) and runs
+# 1.3-1.8 times as long per frame, within both budgets; the first call's budget is the one
+# the emitters miss by more. `Compile.fast_frames` keeps them for the chunk program
 # (docs/records/2026-12-20-first-call-pipelined.md).
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 FAST_FRAMES_OPTIONS = {"xla_cpu_use_fusion_emitters": True}

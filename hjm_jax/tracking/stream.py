@@ -52,8 +52,11 @@ class _OneDevice:
     The first call's compilation is pipelined: the start program is traced, then compiled on
     a host thread while the chunk program is traced from the start's output shapes and
     compiled on another, so the start's compilation, its run and the first chunk's decoding
-    happen during the chunk program's (docs/records/2026-12-20-first-call-pipelined.md). The
-    programs' own calls then find them compiled; nothing about the results changes."""
+    happen during the chunk program's. The programs' own calls then find them compiled;
+    nothing about the results changes. On two cores this gains nothing measurable (XLA's
+    compilation keeps 1.6 of them busy, and the tracing beside it slows as much); with more,
+    the start's compilation is off the first call's path
+    (docs/records/2026-12-20-first-call-pipelined.md)."""
 
     def __init__(self):
         self.chunk_compiled = None
