@@ -118,10 +118,11 @@ def test_fast_frames_compiles_the_chunk_program_with_the_fusion_emitters(seq):
     from hjm_jax.tracking import programs
 
     fast = hjm.Settings(compile=hjm.Compile(fast_frames=True))
-    emitters = programs.run_chunk_jit._jits[True]
-    before = emitters._cache_size()
+    emitters = programs.run_chunk_jit._jits.get(True)
+    before = 0 if emitters is None else emitters._cache_size()
     got = hjm.track(seq, particles=100, root="fixed", settings=fast)
-    assert emitters._cache_size() == before + 1
+    assert programs.run_chunk_jit._jits[True]._cache_size() == before + 1
+    assert programs.compiler_options(True)["xla_cpu_use_fusion_emitters"]
     plain = hjm.track(seq, particles=100, root="fixed")
     assert not np.array_equal(got.joints, plain.joints)
     elbow, wrist = (_error(got, seq.truth, j) for j in ("right_elbow", "right_wrist"))
@@ -129,6 +130,16 @@ def test_fast_frames_compiles_the_chunk_program_with_the_fusion_emitters(seq):
     np.testing.assert_array_equal(
         hjm.track(seq, particles=100, root="fixed", settings=fast).joints, got.joints
     )
+
+
+def test_compiler_options_this_jaxlib_does_not_know_are_left_out():
+    """The programs' XLA options are experimental flags: one that a jaxlib does not know
+    would fail every compilation, so it is left out; those it knows are kept."""
+    from hjm_jax.tracking import programs
+
+    assert not programs._known_option("xla_cpu_no_such_option_anywhere", True)
+    assert programs._known_option("xla_cpu_use_fusion_emitters", False)
+    assert set(programs.compiler_options(False)) == set(programs.COMPILER_OPTIONS)
 
 
 def test_info_diagnostics(seq, tmp_path):

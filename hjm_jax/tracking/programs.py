@@ -9,6 +9,7 @@ weights, the traced settings — is an argument, so such sequences share one com
 from __future__ import annotations
 
 import functools
+import threading
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -257,39 +258,72 @@ def step_arms(
     return lax.map(one, (jnp.arange(static.arms), keys, states, scenes, anchors))
 
 
-# Both programs compile without XLA's CPU fusion emitters: the chunk program then compiles in
-# 60-75 % of the time (3.0-3.6 s instead of 4.0-5.3 at the defaults with one view) and runs
-# 1.3-1.8 times as long per frame, within both budgets; the first call's budget is the one
-# the emitters miss by more. `Compile.fast_frames` keeps them for the chunk program
-# (docs/records/2026-12-20-first-call-pipelined.md).
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-FAST_FRAMES_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
-start_jit = jax.jit(start, static_argnames="static", compiler_options=COMPILER_OPTIONS)
+# XLA's CPU compilation options of both programs. Without the fusion emitters the chunk
+# program compiles in 60-75 % of the time (3.0-3.6 s instead of 4.0-5.3 at the defaults with
+# one view) and runs its frames 1.3-1.8 times as long; the first call's budget is the one the
+# emitters miss by more, and `Compile.fast_frames` keeps them for the chunk program. Without
+# the YNNPACK fusions (offloaded reductions: the shoulder template's alone took a quarter of
+# a one-view frame) the frames take 25-45 % less time either way, for the same compilation
+# (docs/records/2026-12-20-first-call-pipelined.md). These are experimental XLA flags: one
+# this jaxlib does not know is left out rather than failing every compilation.
+COMPILER_OPTIONS = {
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
 
 
-class _ChunkProgram:
-    """`run_chunk` jitted twice, without and with the fusion emitters, each used as
-    `static.settings.compile.fast_frames` asks; called and traced as the jitted function."""
+@functools.cache
+def compiler_options(fast_frames: bool = False) -> dict[str, Any]:
+    """The programs' compiler options (`COMPILER_OPTIONS`, with the fusion emitters for
+    `fast_frames`), those this jaxlib knows."""
+    wanted = {**COMPILER_OPTIONS, "xla_cpu_use_fusion_emitters": fast_frames}
+    return {name: value for name, value in wanted.items() if _known_option(name, value)}
 
-    def __init__(self):
-        def jit(options):
-            return jax.jit(
-                run_chunk,
-                static_argnames="static",
-                donate_argnames="state",
-                compiler_options=options,
-            )
 
-        self._jits = {False: jit(COMPILER_OPTIONS), True: jit(FAST_FRAMES_OPTIONS)}
+@functools.cache
+def _known_option(name: str, value: Any) -> bool:
+    try:
+        jax.jit(lambda x: x + 1.0).lower(np.float32(0.0)).compile({name: value})
+    except Exception as e:  # JaxRuntimeError: INVALID_ARGUMENT: No such compile option
+        if "No such compile option" in str(e):
+            return False
+        raise
+    return True
+
+
+class _Program:
+    """A program jitted for the compiler options its `Static` asks for (`compiler_options`:
+    the chunk program follows `Compile.fast_frames`, the start program never needs it),
+    each created at its first use; called and traced as the jitted function."""
+
+    def __init__(self, fun, fast=lambda static: False, **jit_kwargs):
+        self._fun, self._fast, self._kwargs = fun, fast, jit_kwargs
+        self._jits: dict[bool, Any] = {}
+        self._lock = threading.Lock()  # streams on several host threads share one jit
+
+    def jitted(self, static: Static):
+        fast = self._fast(static)
+        with self._lock:
+            if fast not in self._jits:
+                self._jits[fast] = jax.jit(
+                    self._fun,
+                    static_argnames="static",
+                    compiler_options=compiler_options(fast),
+                    **self._kwargs,
+                )
+            return self._jits[fast]
 
     def __call__(self, *args, static: Static, **kwargs):
-        return self._jits[static.settings.compile.fast_frames](*args, static=static, **kwargs)
+        return self.jitted(static)(*args, static=static, **kwargs)
 
     def trace(self, *args, static: Static, **kwargs):
-        return self._jits[static.settings.compile.fast_frames].trace(*args, static=static, **kwargs)
+        return self.jitted(static).trace(*args, static=static, **kwargs)
 
 
-run_chunk_jit = _ChunkProgram()
+start_jit = _Program(start)
+run_chunk_jit = _Program(
+    run_chunk, fast=lambda static: static.settings.compile.fast_frames, donate_argnames="state"
+)
 
 
 @functools.cache
