@@ -478,7 +478,7 @@ class Resampling(NamedTuple):
 
 class Compile(NamedTuple):
     """How the chunk program is compiled. `fast_frames`: with XLA's CPU fusion emitters, the
-    frames take 25-45 % less time and the first call compiles 1-2 s longer
+    frames take about 30 % less time and the first call compiles 1.5-2.5 s longer
     (measured: docs/records/2026-12-20-first-call-pipelined.md); worth it for long videos and
     batches, whose compilation the command line's cache keeps. The tracks differ from those
     without by rounding (a particle filter's random paths then part), not in accuracy."""

@@ -259,13 +259,13 @@ def step_arms(
 
 
 # XLA's CPU compilation options of both programs. Without the fusion emitters the chunk
-# program compiles in 60-75 % of the time (3.0-3.6 s instead of 4.0-5.3 at the defaults with
-# one view) and runs its frames 1.3-1.8 times as long; the first call's budget is the one the
-# emitters miss by more, and `Compile.fast_frames` keeps them for the chunk program. Without
-# the YNNPACK fusions (offloaded reductions: the shoulder template's alone took a quarter of
-# a one-view frame) the frames take 25-45 % less time either way, for the same compilation
-# (docs/records/2026-12-20-first-call-pipelined.md). These are experimental XLA flags: one
-# this jaxlib does not know is left out rather than failing every compilation.
+# program compiles in 60-75 % of the time (3.0-3.6 s instead of 4.0-5.3 at the defaults
+# with one view) and runs its frames about 1.4 times as long; the first call's budget is the
+# one the emitters miss by more, and `Compile.fast_frames` keeps them for the chunk program.
+# Without the YNNPACK fusions (offloaded reductions: the shoulder template's alone took a
+# quarter of a one-view frame) the frames take 20-30 % less time either way, for the same
+# compilation (docs/records/2026-12-20-first-call-pipelined.md). These are experimental XLA
+# flags: one this jaxlib does not know is left out rather than failing every compilation.
 COMPILER_OPTIONS = {
     "xla_cpu_use_fusion_emitters": False,
     "xla_cpu_experimental_ynn_fusion_type": "",
