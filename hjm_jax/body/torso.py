@@ -26,6 +26,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray, UInt32
 
 from hjm_jax.arm import appearance
 from hjm_jax.arm.projection import project
+from hjm_jax.arm.regions import view_sizes
 from hjm_jax.data.calibration import Camera
 from hjm_jax.filters.base import JointContext, Scored, weighted_mean
 from hjm_jax.settings import Histogram, Torso
@@ -113,7 +114,7 @@ def body_histograms(
         xs, ys, w = appearance.rectangle_points(
             uv[NECK], uv[PELVIS], height=height, n_along=ALONG, n_across=ACROSS
         )
-        size = jnp.stack([camera.width, camera.height]).astype(jnp.float32)
+        size = view_sizes(camera).astype(jnp.float32)
         hist = appearance.region_histogram(
             frame,
             size,

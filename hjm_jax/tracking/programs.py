@@ -63,15 +63,20 @@ class Body(NamedTuple):
         return self.arms.estimates
 
 
-def make_filter(scene: Scene, static: Static) -> Filter:
-    """The HJM or the naive filter over the arm model of `scene`."""
-    model = ArmModel(scene, static.settings, static.chain, static.keypoints)
-    s = static.settings
-    common = dict(
+def _resampling(s: Settings) -> dict[str, Any]:
+    """Every filter's resampling and recovery keywords (the arms' and the torso's)."""
+    return dict(
         resampler=s.resampling.method,
         resample_threshold=s.resampling.threshold,
         recovery=s.recovery,
     )
+
+
+def make_filter(scene: Scene, static: Static) -> Filter:
+    """The HJM or the naive filter over the arm model of `scene`."""
+    model = ArmModel(scene, static.settings, static.chain, static.keypoints)
+    s = static.settings
+    common = _resampling(s)
     if static.method == "hjm":
         return make_hjm_filter(
             model,
@@ -138,13 +143,10 @@ def start(
 
 def torso_filter(scenes: Body, arm_states, static: Static, obs=None) -> Filter:
     """The HJM filter over the torso alone (`torso_model`)."""
-    s = static.settings
     return make_hjm_filter(
         torso_model(scenes, arm_states, static, obs),
         num_particles=static.num_particles,
-        resampler=s.resampling.method,
-        resample_threshold=s.resampling.threshold,
-        recovery=s.recovery,
+        **_resampling(static.settings),
     )
 
 
