@@ -63,6 +63,11 @@ def cells(mm, px) -> str:
     return " | ".join(f"{a:.0f} mm {b:.1f} px" for a, b in zip(mm, px, strict=True))
 
 
+def mean_cells(got) -> str:
+    """`cells` of the mean over runs of their (mm, px) errors."""
+    return cells(np.mean([g[0] for g in got], 0), np.mean([g[1] for g in got], 0))
+
+
 def accuracy(folder: Path) -> dict:
     """{"both", "alone", "still"}: (mm (6,), px (6,)) of each way of tracking."""
     seq = hjm.load_sequence(folder, arm="both")
@@ -112,9 +117,7 @@ def main(argv=None) -> None:
                     rows[way].append((mm, px))
                     print(f"| {folder.name} | {way} | {cells(mm, px)} |", flush=True)
         for way, got in rows.items():
-            mm = np.mean([g[0] for g in got], 0)
-            px = np.mean([g[1] for g in got], 0)
-            print(f"| mean of {len(got)} | {way} | {cells(mm, px)} |")
+            print(f"| mean of {len(got)} | {way} | {mean_cells(got)} |")
         c = cost(render(files[0], views, 0, max(args.frames, FRAMES + 1)))
         (b, bl, bh), (r, rl, rh) = c["both"], c["right"]
         print(

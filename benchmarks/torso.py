@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from both_arms import cells, errors, render
+from both_arms import errors, mean_cells, render
 from cost import FRAMES
 from run import chunk_timer, machine
 
@@ -92,13 +92,9 @@ def main(argv=None) -> None:
                 folder = render(path, views, 0, args.frames, arm)
                 for way, got in accuracy(folder, arm, seeds).items():
                     rows[way] += got
-                    mm = np.mean([g[0] for g in got], 0)
-                    px = np.mean([g[1] for g in got], 0)
-                    print(f"| {path.stem} | {way} | {cells(mm, px)} |", flush=True)
+                    print(f"| {path.stem} | {way} | {mean_cells(got)} |", flush=True)
             for way, got in rows.items():
-                mm = np.mean([g[0] for g in got], 0)
-                px = np.mean([g[1] for g in got], 0)
-                print(f"| mean of {len(got)} | {way} | {cells(mm, px)} |")
+                print(f"| mean of {len(got)} | {way} | {mean_cells(got)} |")
             diff = np.array([a[0] - b[0] for a, b in zip(rows["auto"], rows["off"], strict=True)])
             se = diff.std(0, ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else diff[0] * np.nan
             parts = " | ".join(
