@@ -55,49 +55,45 @@ def random_camera(rng: np.random.Generator, skew: float = 0.0, distortion: bool 
 
 
 @contextlib.contextmanager
-def count_compiles():
-    """Count the programs compiled inside the block, by XLA or loaded from the persistent
-    compilation cache (the tests keep one): `with count_compiles() as n: ...; n[0]`."""
-    count = [0]
-
-    def compiled(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            count[0] += 1
-
-    def loaded(event, **kwargs):
-        if event == "/jax/compilation_cache/cache_hits":
-            count[0] += 1
-
-    jax.monitoring.register_event_duration_secs_listener(compiled)
-    jax.monitoring.register_event_listener(loaded)
-    try:
-        yield count
-    finally:
-        jax.monitoring.unregister_event_duration_listener(compiled)
-        jax.monitoring.unregister_event_listener(loaded)
-
-
-@contextlib.contextmanager
 def program_events():
-    """Per program name, how often it was lowered ("lower") and compiled by XLA ("compile")
-    inside the block: `with program_events() as ev: ...; ev["lower"]["jit(run_chunk)"]`.
-    Lowering always precedes a compilation or a load from the persistent cache, so a
-    program asked for twice with different argument shapes is lowered twice."""
+    """Per program name, how often it was lowered ("lower"), compiled by XLA ("compile") and
+    loaded from the persistent compilation cache ("loaded", by the name "": the event names
+    none) inside the block: `with program_events() as ev: ...; ev["lower"]["jit(run_chunk)"]`.
+    Lowering always precedes a compilation or a load, so a program asked for twice with
+    different argument shapes is lowered twice."""
     events = {"lower": collections.Counter(), "compile": collections.Counter()}
+    events["loaded"] = collections.Counter()
     names = {
         "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
         "/jax/core/compile/backend_compile_duration": "compile",
     }
 
-    def seen(event, duration, **kwargs):
+    def timed(event, duration, **kwargs):
         if event in names:
             events[names[event]][kwargs.get("fun_name", "")] += 1
 
-    jax.monitoring.register_event_duration_secs_listener(seen)
+    def loaded(event, **kwargs):
+        if event == "/jax/compilation_cache/cache_hits":
+            events["loaded"][kwargs.get("fun_name", "")] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(timed)
+    jax.monitoring.register_event_listener(loaded)
     try:
         yield events
     finally:
-        jax.monitoring.unregister_event_duration_listener(seen)
+        jax.monitoring.unregister_event_duration_listener(timed)
+        jax.monitoring.unregister_event_listener(loaded)
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Count the programs compiled inside the block, by XLA or loaded from the persistent
+    compilation cache (the tests keep one): `with count_compiles() as n: ...; n[0]` (read
+    after the block)."""
+    count = [0]
+    with program_events() as events:
+        yield count
+    count[0] = sum(events["compile"].values()) + sum(events["loaded"].values())
 
 
 def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
