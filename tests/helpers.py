@@ -96,6 +96,19 @@ def count_compiles():
     count[0] = sum(events["compile"].values()) + sum(events["loaded"].values())
 
 
+def hard_histogram_loop(image, xs, ys, weights, bins):
+    """A normalised joint RGB histogram of the pixels nearest (xs, ys) inside the image
+    (H, W, 3), a loop over samples: an outside reference for the package's histograms."""
+    h, w = image.shape[:2]
+    hist = np.zeros((bins, bins, bins))
+    for x, y, wt in zip(xs, ys, weights, strict=True):
+        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
+            continue
+        r, g, b = (int(c) * bins // 256 for c in image[int(np.round(y)), int(np.round(x))])
+        hist[r, g, b] += wt
+    return hist.ravel() / hist.sum()
+
+
 def swing_motion(num_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
     """(T, 3, 3) right-arm motion: elbow and wrist swing mostly in the image plane."""
     rng = np.random.default_rng(seed)

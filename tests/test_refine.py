@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import SPEC_CAMERA, count_compiles, rendered_views
+from helpers import SPEC_CAMERA, count_compiles, hard_histogram_loop, rendered_views
 
 import hjm_jax as hjm
 from hjm_jax.arm import appearance, regions, terms, views
@@ -102,17 +102,6 @@ def _bilinear(rgb, x, y):
     return top * (1 - fy) + bottom * fy
 
 
-def _hist_by_hand(rgb, xs, ys, ws, bins):
-    """The hard joint-RGB histogram of the pixels nearest the samples inside the view, a
-    loop over samples, normalised."""
-    hist = np.zeros((bins, bins, bins))
-    for x, y, w in zip(xs, ys, ws, strict=True):
-        if _inside(rgb, x, y):
-            r, g, b = (int(c) * bins // 256 for c in _nearest(rgb, x, y))
-            hist[r, g, b] += w
-    return hist.ravel() / hist.sum()
-
-
 def _by_hand(settings, term, ref, rgb, cam, pose, pose0, widths):
     """One term's score in one view at `pose`, outside the model's scoring: the package's
     region geometry (its samplers, checked in test_regions) at the NumPy projection, the
@@ -155,9 +144,9 @@ def _by_hand(settings, term, ref, rgb, cam, pose, pose0, widths):
                 total += k
         return match / total if total > 0 else 0.0
     bins = settings.histogram.bins
-    now = _hist_by_hand(rgb, *points(term, pose), bins)
+    now = hard_histogram_loop(rgb, *points(term, pose), bins)
     # The references are sampled REFERENCE_DENSITY times more densely (along and across).
-    then = _hist_by_hand(rgb, *points(ref, pose0, regions.REFERENCE_DENSITY), bins)
+    then = hard_histogram_loop(rgb, *points(ref, pose0, regions.REFERENCE_DENSITY), bins)
     return np.sum(np.sqrt(now * then))
 
 

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import hard_histogram_loop
 
 import hjm_jax as hjm
 from hjm_jax.body.torso import place, rotation_matrix, torso_frame
@@ -152,18 +153,6 @@ def torso_start():
         scene=scene,
         state=state,
     )
-
-
-def hard_histogram_loop(image, xs, ys, weights, bins):
-    """A normalised joint RGB histogram of the pixels nearest (xs, ys), a loop over samples."""
-    h, w = image.shape[:2]
-    hist = np.zeros((bins, bins, bins))
-    for x, y, wt in zip(xs, ys, weights, strict=True):
-        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
-            continue
-        r, g, b = (int(c) * bins // 256 for c in image[int(np.round(y)), int(np.round(x))])
-        hist[r, g, b] += wt
-    return hist.ravel() / hist.sum()
 
 
 def body_reference(cam, image, points, width, bins):
