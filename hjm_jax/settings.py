@@ -257,10 +257,9 @@ class Proposal(NamedTuple):
         keypoint_fraction: where the sequence has keypoints, a share of the elbow's and
             wrist's particles drawn where their detection's ray (in the view most confident
             of it) meets the bone sphere, near or far, importance-corrected; 0: off. With
-            keypoints present it takes the place of `image_fraction`.
-        keypoint_root: a tracked shoulder's share too, drawn on its detection's ray at
-            the depth its dynamics predict (a free root has no sphere); off: measured, it
-            does not pay (docs/records/2026-12-19-shoulder-keypoint-draws.md).
+            keypoints present it takes the place of `image_fraction`. A tracked shoulder
+            has no sphere and no such draws (drawn on its ray at the predicted depth they
+            did not pay: docs/records/2026-12-19-shoulder-keypoint-draws.md).
     """
 
     root_variance_across: float = 40.0
@@ -277,7 +276,6 @@ class Proposal(NamedTuple):
     image_grid: int = 16
     image_sharpness: float = 20.0
     keypoint_fraction: float = 0.2
-    keypoint_root: bool = False
 
 
 class Regions(NamedTuple):
@@ -351,12 +349,21 @@ class Appearance(NamedTuple):
             estimate are blended in at `template_drift` per template side the shoulder
             travels (parallax slides the torso behind a travelling shoulder; a standing body
             keeps frame 0's), where it still matches (similarity >= `template_gate`).
+        template_fade: with several views and keypoints, the shoulder template's weight
+            is exp(-(d / (template_fade * side))^2), d the shoulder's distance from its
+            frame-0 place, side the template's in mm at frame 0: frame 0's square holds
+            background that a static camera still shows where the shoulder was, and it
+            holds a travelling shoulder back; a shoulder that stays keeps the template
+            whole. Without keypoints the template is the best a travelling shoulder has,
+            and fading it lost more than it gained
+            (docs/records/2026-12-20-template-fade.md); 0: off.
     """
 
     drift: float = 0.02
     drift_gate: float = 0.7
     template_drift: float = 2.5
     template_gate: float = 0.3
+    template_fade: float = 1.0
 
 
 class Likelihood(NamedTuple):
@@ -700,9 +707,10 @@ class Settings(_Components):
             )
         if not 0 <= a.drift < 1 or not 0 <= a.drift_gate <= 1:
             raise InputError("settings.appearance.drift must be in [0, 1), drift_gate in [0, 1]")
-        if not a.template_drift >= 0 or not 0 <= a.template_gate <= 1:
+        if not a.template_drift >= 0 or not 0 <= a.template_gate <= 1 or not a.template_fade >= 0:
             raise InputError(
-                "settings.appearance.template_drift must be >= 0, template_gate in [0, 1]"
+                "settings.appearance.template_drift and template_fade must be >= 0,"
+                " template_gate in [0, 1]"
             )
         if se.layers < 1:
             raise InputError("settings.search.layers: must be at least 1")

@@ -18,7 +18,7 @@ from hjm_jax.arm.scene import make_scene
 from hjm_jax.data.calibration import camera_from_dict
 from hjm_jax.filters.base import JointContext
 from hjm_jax.joints import chain
-from hjm_jax.settings import SEED_TERMS, Settings
+from hjm_jax.settings import SEED_TERMS, Appearance, Settings
 
 SHOULDER = np.array([-200.0, 0.0, 1450.0])
 
@@ -270,7 +270,7 @@ def _factor_at(model, j, frames, truth, t):
     """Joint j's soft log-likelihood at frame t (the joints above it at their truth)."""
     current = jnp.asarray(truth[t], jnp.float32)
     dyn = model.init_state(jnp.asarray(truth[0], jnp.float32))
-    weights = model.view_weights(model._factor(j)[1], current)
+    weights = model.view_weights(model._factor(j)[1], current, dyn)
     ctx = JointContext(j, current, None, None, dyn, frames, root=j == 0)
     return ctx, model.soft_log_likelihood(ctx, weights)
 
@@ -427,3 +427,54 @@ def test_each_option_changes_the_track(two_views, name):
 def test_bad_refinement_settings_are_refused(change):
     with pytest.raises(hjm.InputError):
         Settings(**change).validate()
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _keypoint_scene(settings, ch, keypoints, frames, cams, pose):
+    weights = jnp.ones(cams.R.shape[0], jnp.float32)
+    return make_scene(settings, ch, frames, cams, pose, weights, settings.traced(), keypoints)
+
+
+def test_template_weight_fades_with_the_shoulders_travel(three_views):
+    """`Appearance.template_fade` k: with several views and keypoints the shoulder template's
+    weight is exp(-(d / (k side))^2), d the shoulder estimate's distance from frame 0's and
+    side the template's in mm (frame-0 width x depth / focal length, by hand here); it
+    scales the template's row of the gated weights and no other; one view, no keypoints or
+    k = 0 leave the weight 1."""
+    frames, cams, truth = three_views
+    pose = jnp.asarray(truth[0], jnp.float32)
+    ch = chain("tracked")
+
+    def model(settings, views=3, keypoints=True):
+        scene = _keypoint_scene(settings, ch, keypoints, frames[:views], stack(cams[:views]), pose)
+        return ArmModel(scene, settings, ch, keypoints)
+
+    fading = model(Settings(appearance=Appearance(template_fade=0.7)))
+    g = fading.scene.geometry
+    side = Settings().regions.template_scale * float(g.widths[0, 0]) * float(g.depths0[0, 0])
+    side /= float(cams[0].K[0][0])
+    assert 40 < side < 400, side  # a shoulder template's side, mm
+    weight = jax.jit(fading._template_weight)
+    for d in (0.0, 0.3 * side, 0.7 * side, 1.5 * side):
+        moved = pose.at[0, 1].add(d)
+        want = np.exp(-((d / (0.7 * side)) ** 2))
+        assert float(weight(moved)) == pytest.approx(want, abs=1e-5)
+    which = tuple(range(len(fading.table.terms)))
+    template = [t.region == "template" for t in fading.table.terms]
+    assert sum(template) == 1
+    state = fading.init_state(pose)
+    assert float(state.template_weight) == 1.0
+    full = np.asarray(fading._gated(which, fading.scene.view_weights, state))
+    faded = np.asarray(
+        fading._gated(which, fading.scene.view_weights, state._replace(template_weight=0.25))
+    )
+    np.testing.assert_allclose(faded[template], 0.25 * full[template], rtol=1e-6)
+    np.testing.assert_array_equal(faded[~np.asarray(template)], full[~np.asarray(template)])
+    moved = pose.at[0, 1].add(side)
+    for other in (
+        model(Settings(appearance=Appearance(template_fade=0.7)), views=1),
+        model(Settings(appearance=Appearance(template_fade=0.7)), keypoints=False),
+        model(Settings(appearance=Appearance(template_fade=0.0))),
+    ):
+        assert not other._fades_templates()
+        assert float(jax.jit(other._template_weight)(moved)) == 1.0

@@ -23,7 +23,7 @@ from hjm_jax.arm import references as refs
 from hjm_jax.arm.dynamics import VelocityState, init_velocity, update_velocity
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.arm.projection import project
-from hjm_jax.arm.proposals import image_mixture, keypoint_mixture, motion_tril, ray_mixture
+from hjm_jax.arm.proposals import image_mixture, keypoint_mixture, motion_tril
 from hjm_jax.arm.refine import refine
 from hjm_jax.arm.scene import Scene, scoring
 from hjm_jax.arm.terms import (
@@ -38,7 +38,7 @@ from hjm_jax.arm.terms import (
 from hjm_jax.arm.views import share_views, view_visibility
 from hjm_jax.filters.base import JointContext, Prior, Scored, weighted_mean, weighted_mode
 from hjm_jax.joints import ARM_PARENTS, Chain
-from hjm_jax.settings import Settings
+from hjm_jax.settings import REGION_KINDS, Settings
 
 
 class Observation(NamedTuple):
@@ -58,12 +58,14 @@ def as_observation(obs) -> Observation:
 
 
 class ArmState(NamedTuple):
-    """What the arm model carries from frame to frame: the velocity model, and the reference
-    histograms and templates (the scene's, drifting when `Appearance.drift` > 0)."""
+    """What the arm model carries from frame to frame: the velocity model, the reference
+    histograms and templates (the scene's, drifting when `Appearance.drift` > 0), and the
+    templates' weight (`Appearance.template_fade`)."""
 
     velocity: VelocityState
     references: Float[Array, "views references cells"]
     templates: Float[Array, "views references samples 4"]
+    template_weight: Float[Array, ""]
 
 
 class ArmModel:
@@ -114,6 +116,7 @@ class ArmModel:
             init_velocity(estimates, self.settings.dynamics.ar_history),
             self.scene.references,
             self.scene.templates,
+            jnp.ones((), jnp.float32),
         )
 
     def update_state(self, state: ArmState, estimates, lost, obs) -> ArmState:
@@ -122,6 +125,7 @@ class ArmModel:
             velocity=velocity,
             references=self._drift(state.references, estimates, lost, obs),
             templates=self._drift_templates(state.templates, velocity, estimates, lost, obs),
+            template_weight=self._template_weight(estimates),
         )
 
     def _drift(self, references, estimates, lost, obs):
@@ -154,18 +158,44 @@ class ArmModel:
         now = refs.reference_templates(
             regions, self.table, as_observation(obs).frames, scene.cameras, pose, scene.geometry
         )
-        # The template's side in mm at the shoulder's frame-0 depth, in the first view.
+        speed = jnp.linalg.norm(velocity.mean[0])
+        rate = jnp.minimum(1.0, appearance.template_drift * speed / self._template_side())
+        std = self.settings.likelihood.template_std
+        kernel = template_kernel(regions)
+        return refs.drift_templates(appearance, std, kernel, templates, now, rate, lost)
+
+    def _fades_templates(self) -> bool:
+        """Whether the templates' weight follows the shoulder's travel (statically: several
+        views and keypoints)."""
+        return (
+            self.settings.appearance.template_fade > 0
+            and self.chain.root_tracked
+            and not self.one_view
+            and self.keypoint_terms
+            and any(REGION_KINDS[t.region].compare == "template" for t in self.table.terms)
+        )
+
+    def _template_weight(self, estimates) -> Float[Array, ""]:
+        """With several views, the templates' weight for the next frame (`template_fade`):
+        exp(-(d / (template_fade * side))^2), d the shoulder's distance from its frame-0
+        place and side the template's in mm at its frame-0 depth in the first view."""
+        if not self._fades_templates():
+            return jnp.ones((), jnp.float32)
+        reach = self.settings.appearance.template_fade * self._template_side()
+        d = jnp.linalg.norm(estimates[0] - self.scene.shoulder)
+        return jnp.exp(-jnp.square(d / reach)).astype(jnp.float32)
+
+    def _template_side(self) -> Float[Array, ""]:
+        """The shoulder template's side in mm at its frame-0 depth in the first view (at
+        least 1)."""
+        scene = self.scene
         side = (
-            regions.template_scale
+            self.settings.regions.template_scale
             * scene.geometry.widths[0, 0]
             * scene.geometry.depths0[0, 0]
             / scene.cameras.K[0, 0, 0]
         )
-        speed = jnp.linalg.norm(velocity.mean[0])
-        rate = jnp.minimum(1.0, appearance.template_drift * speed / jnp.maximum(side, 1.0))
-        std = self.settings.likelihood.template_std
-        kernel = template_kernel(regions)
-        return refs.drift_templates(appearance, std, kernel, templates, now, rate, lost)
+        return jnp.maximum(side, 1.0)
 
     def _update_velocity(self, velocity: VelocityState, estimates, lost) -> VelocityState:
         d = self.settings.dynamics
@@ -327,9 +357,9 @@ class ArmModel:
 
     def _from_keypoints(self, key, ctx: JointContext, x, means, spread, wide):
         """`proposals.keypoint_mixture` in the view most confident of the joint's detection
-        (a tracked shoulder's: `proposals.ray_mixture`). Of this arm's detection and
-        the other arm's, the one nearer the prediction is drawn from: through a left/right
-        swap the draws stay on this arm."""
+        (a tracked shoulder has no sphere: its particles are left as drawn). Of this arm's
+        detection and the other arm's, the one nearer the prediction is drawn from: through
+        a left/right swap the draws stay on this arm."""
         scene, arm_joint = self.scene, self._arm_joint(ctx.j)
         previous = self._arm_pose(ctx.model_state.velocity.previous)
         detections = pick_person(scene.cameras, previous, ctx.obs.keypoints)  # (V, 2, 3, 3)
@@ -349,14 +379,12 @@ class ArmModel:
             sphere = self._sphere(arm_joint, ctx.current)
             return keypoint_mixture(key, p, camera, own[v], std[v], sphere, x, means, tril, wide)
 
-        def on_ray(_):  # a tracked shoulder has no sphere: its ray at the predicted depth
-            if not p.keypoint_root:
-                return x, jnp.zeros(x.shape[0], x.dtype)
-            return ray_mixture(key, p, camera, own[v], std[v], x, means, tril)
+        def as_drawn(_):
+            return x, jnp.zeros(x.shape[0], x.dtype)
 
         if isinstance(arm_joint, int):
-            return on_ray(None) if arm_joint == 0 else on_sphere(None)
-        return lax.cond(arm_joint == 0, on_ray, on_sphere, None)
+            return as_drawn(None) if arm_joint == 0 else on_sphere(None)
+        return lax.cond(arm_joint == 0, as_drawn, on_sphere, None)
 
     def _image_term(self):
         """(index, term) in the table of `Proposal.image_term`, None when it is not there."""
@@ -410,12 +438,18 @@ class ArmModel:
     def _scores(self, which, pose, obs, state: ArmState, kind=None):
         """(T,) per-term scores of one arm pose, the views summed by the sequence's weights."""
         per_view = self._view_scores(which, pose, obs, state, kind)
-        weights = self._gated(which, self.scene.view_weights)
+        weights = self._gated(which, self.scene.view_weights, state)
         return reduce_views(self._terms(which), per_view, weights)
 
-    def _gated(self, which, weights):
-        """(T, V) weights of the terms `which`, from (V,) or (T, V) ones, times their gates."""
+    def _gated(self, which, weights, state: ArmState):
+        """(T, V) weights of the terms `which`, from (V,) or (T, V) ones, times their gates
+        and, for templates, `state`'s template weight."""
         gates = self.scene.gates[:, np.asarray(which)].T
+        if self._fades_templates():
+            fades = np.asarray(
+                [REGION_KINDS[self.table.terms[i].region].compare == "template" for i in which]
+            )
+            gates = gates * jnp.where(fades[:, None], state.template_weight, 1.0)
         return jnp.broadcast_to(weights, gates.shape) * gates
 
     def _view_scores(self, which, pose, obs, state: ArmState, kind=None):
@@ -444,12 +478,13 @@ class ArmModel:
         parent = jnp.maximum(arm_joint - 1, 0)  # the chain's parent, ARM_PARENTS
         return self._arm_pose(current)[parent], self.scene.bones[parent]
 
-    def view_weights(self, which, pose):
+    def view_weights(self, which, pose, state: ArmState):
         """(T, V) weights of the factor's terms in every view at `pose` (`view_weighting`),
         from the sequence's view weights."""
         scene = self.scene
         if self.settings.likelihood.view_weighting == "none" or self.one_view:
-            return self._gated(which, scene.view_weights)  # as `share_views` gives one view
+            # as `share_views` gives one view
+            return self._gated(which, scene.view_weights, state)
         seen = view_visibility(
             self.settings.regions,
             self._terms(which),
@@ -458,7 +493,7 @@ class ArmModel:
             scene.geometry,
             scene.bones,
         )
-        return self._gated(which, share_views(scene.view_weights, seen))
+        return self._gated(which, share_views(scene.view_weights, seen), state)
 
     def score(self, ctx: JointContext, x) -> Scored:
         """Joint j's factor: its terms differ from joint to joint, so a traced j branches."""
@@ -475,7 +510,7 @@ class ArmModel:
 
         scores = jax.vmap(per_view)(x)
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, state, reach)
-        weights = self.view_weights(which, centre)
+        weights = self.view_weights(which, centre, state)
         scored = self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
         anchor = getattr(ctx.obs, "anchor", None)
         if arm_joint == 0 and anchor is not None:  # held near its place on the torso
@@ -515,7 +550,7 @@ class ArmModel:
             scores = jax.vmap(one)(x)
         else:  # bound the memory of N^K particles' samples and histograms
             scores = lax.map(one, x, batch_size=block)
-        return self._fold(which, scores)
+        return self._fold(which, scores, self._gated(which, self.scene.view_weights, state))
 
     # The estimate.
 
@@ -542,5 +577,5 @@ class ArmModel:
         ctx = ctx._replace(j=j)
         arm_joint, which, reach = self._factor(j)
         at = self._pose_for(arm_joint, estimate, ctx.current, ctx.model_state, reach)
-        ll = self.soft_log_likelihood(ctx, self.view_weights(which, at))
+        ll = self.soft_log_likelihood(ctx, self.view_weights(which, at, ctx.model_state))
         return refine(self.settings.refinement, ll, estimate, self._sphere(arm_joint, ctx.current))

@@ -128,32 +128,3 @@ def keypoint_mixture(
     log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
     usable = detection[2] > 0
     return _unless_unusable(usable, x, mixed, log_ratio)
-
-
-def ray_mixture(
-    key: PRNGKeyArray,
-    proposal: Proposal,
-    camera: Camera,
-    detection: Float[Array, " 3"],
-    std_px: Float[Array, ""],
-    x: Float[Array, "particles 3"],
-    means: Float[Array, "particles 3"],
-    tril: Float[Array, "3 3"],
-) -> tuple[Float[Array, "particles 3"], Float[Array, " particles"]]:
-    """For a joint with no sphere (a tracked shoulder): the last `keypoint_fraction` of the
-    particles `x` replaced by draws on the detection's ray at the depth the dynamics predict
-    (the mean prediction's depth in this view, the prior's std along the camera's axis:
-    `seeding.ray_draw`), and every particle's log(prior / proposal) under the mixture of
-    the dynamics (each prediction's Gaussian of `tril`) and the draw. Where the joint is not
-    detected, `x` unchanged and zeros."""
-    num = int(round(proposal.keypoint_fraction * x.shape[0]))
-    axis = camera.R[2]
-    depth = jnp.mean(means, axis=0) @ axis + camera.t[2]
-    depth_std = jnp.sqrt(jnp.maximum(jnp.sum((tril.T @ axis) ** 2), 1.0))
-    uv = detection[:2]
-    drawn = seeding.ray_draw(jax.random.fold_in(key, 4), camera, uv, std_px, depth, depth_std, num)
-    mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
-    log_p = seeding.log_gaussian_mixture(mixed, means, tril)
-    log_g = seeding.ray_log_density(camera, uv, std_px, depth, depth_std, mixed)
-    log_ratio = _against_mixture(log_p, log_g, proposal.keypoint_fraction)
-    return _unless_unusable(detection[2] > 0, x, mixed, log_ratio)
