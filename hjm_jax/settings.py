@@ -5,7 +5,8 @@ Each component is a small hashable NamedTuple read by the module it belongs to: 
 `Histogram`, `Appearance` (references that follow the subject), `Likelihood` (the table of
 terms and its fold), `Search` (annealed layers), `Estimator`, `Refinement`, `Resampling`,
 `Recovery`. `Settings` only groups them. Most fields shape the compiled program and are
-static; the two in `TRACED` (`likelihood.scale`, `recovery.lost_similarity`) are numbers
+static; the three in `TRACED` (`likelihood.scale` and `keypoint_scale`,
+`recovery.lost_similarity`) are numbers
 the program reads from the scene's arrays, so sequences that differ only in them share one
 compiled program and one batch.
 
@@ -376,6 +377,10 @@ class Likelihood(NamedTuple):
     Attributes:
         terms: the table (`TERMS` by name, or `Term`s of one's own).
         scale: the inverse temperature above; traced (read as data, not compiled in).
+        keypoint_scale: the scale instead where the sequence has keypoints: the detections
+            carry the arm and the images refine it; a colour histogram that prefers the
+            torso or the other arm (cloth or skin of the same colour) no longer outweighs
+            them (docs/records/2026-12-20-template-fade.md); traced.
         penalty_gate: a penalty against an image reference counts in each view only as far
             as it does not already fire at frame 0's given pose ("beyond the wrist is not
             the forearm" is false of a bare forearm, whose hand looks like it).
@@ -397,6 +402,7 @@ class Likelihood(NamedTuple):
 
     terms: tuple[Term, ...] = DEFAULT_TERMS
     scale: float = 20.0
+    keypoint_scale: float = 10.0
     penalty_gate: bool = True
     view_weighting: str = "visibility"
     template_std: float = 30.0
@@ -574,7 +580,12 @@ FLAT = {
     "lost_similarity": ("recovery", "lost_similarity"),
 }
 # The fields the compiled program reads as data (from the scene): (component, field).
-TRACED = (("likelihood", "scale"), ("recovery", "lost_similarity"))
+# The traced fields by the names of the scene's arrays.
+TRACED = {
+    "likelihood_scale": ("likelihood", "scale"),
+    "keypoint_scale": ("likelihood", "keypoint_scale"),
+    "lost_similarity": ("recovery", "lost_similarity"),
+}
 
 
 class _Components(NamedTuple):
@@ -669,6 +680,7 @@ class Settings(_Components):
             ("estimator", "bandwidth"),
             ("likelihood", "template_std"),
             ("likelihood", "scale"),
+            ("likelihood", "keypoint_scale"),
             ("likelihood", "keypoint_std"),
             ("likelihood", "keypoint_outlier"),
             ("likelihood", "plate_contrast"),
@@ -756,7 +768,7 @@ class Settings(_Components):
     def static(self) -> Settings:
         """These settings with the traced fields at their defaults: the compiled program's key."""
         out = self
-        for component, field in TRACED:
+        for component, field in TRACED.values():
             default = getattr(getattr(_DEFAULTS, component), field)
             out = out._replace(**{component: getattr(out, component)._replace(**{field: default})})
         return out
@@ -765,8 +777,7 @@ class Settings(_Components):
         """The traced fields' values, for the scene's arrays, by their flat names."""
         return {
             name: float(getattr(getattr(self, component), field))
-            for name, (component, field) in FLAT.items()
-            if (component, field) in TRACED
+            for name, (component, field) in TRACED.items()
         }
 
 

@@ -430,9 +430,14 @@ def test_bad_refinement_settings_are_refused(change):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _keypoint_scene(settings, ch, keypoints, frames, cams, pose):
+def _scene_of(static, ch, keypoints, frames, cams, pose, traced):
     weights = jnp.ones(cams.R.shape[0], jnp.float32)
-    return make_scene(settings, ch, frames, cams, pose, weights, settings.traced(), keypoints)
+    return make_scene(static, ch, frames, cams, pose, weights, traced, keypoints)
+
+
+def _keypoint_scene(settings, ch, keypoints, frames, cams, pose):
+    """A scene as the tracker builds it: static settings apart from the traced numbers."""
+    return _scene_of(settings.static(), ch, keypoints, frames, cams, pose, settings.traced())
 
 
 def test_template_weight_fades_with_the_shoulders_travel(three_views):
@@ -478,3 +483,27 @@ def test_template_weight_fades_with_the_shoulders_travel(three_views):
     ):
         assert not other._fades_templates()
         assert float(jax.jit(other._template_weight)(moved)) == 1.0
+
+
+def test_keypoint_scale_replaces_the_scale_where_keypoints_are_scored(three_views):
+    """`Likelihood.keypoint_scale` is the scene's inverse temperature where the table scores
+    keypoints; `scale` without keypoints, or with keypoints whose terms are all switched
+    off; both traced: one compiled scene program serves every value."""
+    frames, cams, truth = three_views
+    pose = jnp.asarray(truth[0], jnp.float32)
+    ch = chain("tracked")
+    base = Settings().replace(likelihood_scale=16.0)
+    s = base.replace(likelihood=base.likelihood._replace(keypoint_scale=7.0))
+    no_density = s.replace(terms=tuple(t for t in s.likelihood.terms if t.kind != "density"))
+
+    def scale(settings, keypoints):
+        scene = _keypoint_scene(settings, ch, keypoints, frames, stack(cams), pose)
+        return float(scene.likelihood_scale)
+
+    assert scale(s, True) == 7.0
+    assert scale(s, False) == 16.0
+    assert scale(no_density, True) == 16.0
+    with count_compiles() as compiled:
+        other = s.replace(likelihood=s.likelihood._replace(keypoint_scale=3.0))
+        assert scale(other, True) == 3.0
+    assert compiled[0] == 0

@@ -37,7 +37,8 @@ class Scene(NamedTuple):
         view_weights: (V,) each view's weight in the likelihood.
         gates: (V, T) a weight per view and term of the table: 1, but for a penalty against
             an image reference 1 - its score at frame 0's given pose (`penalty_gate`).
-        likelihood_scale: the likelihood's inverse temperature (`Likelihood.scale`).
+        likelihood_scale: the likelihood's inverse temperature (`Likelihood.scale`, or
+            `keypoint_scale` for a sequence with keypoints).
         lost_similarity: a joint is lost below this best similarity.
         plates: (V, H, W) packed background plates, for the table's "plate" terms (None
             without such terms); plate_ok: (V,) the views that have one.
@@ -101,6 +102,10 @@ def make_scene(
     evidence = Evidence(
         frame0, cameras, references, templates, geometry, plates=plate, plate_ok=plate_ok
     )
+    # Where keypoints are scored, the images' scale gives way to them (`keypoint_scale`).
+    scaled = (
+        "keypoint_scale" if any(t.kind == "density" for t in table.terms) else "likelihood_scale"
+    )
     return Scene(
         cameras=cameras,
         references=references,
@@ -111,7 +116,7 @@ def make_scene(
         geometry=geometry,
         view_weights=view_weights,
         gates=penalty_gates(score_with, evidence, pose),
-        likelihood_scale=jnp.asarray(traced["likelihood_scale"], jnp.float32),
+        likelihood_scale=jnp.asarray(traced[scaled], jnp.float32),
         lost_similarity=jnp.asarray(traced["lost_similarity"], jnp.float32),
         plates=plate,
         plate_ok=plate_ok,
