@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import jax
+import keypoints as keypoint_benchmark
 import numpy as np
 import suite
 from run import chunk_timer
@@ -64,7 +65,7 @@ def first_call(path: Path, name: str) -> float:
 
 def _first_call_here(path: str, name: str) -> None:
     seq = hjm.load_sequence(path)
-    settings = CONFIGURATIONS[name]
+    settings = CONFIGURATIONS.get(name, _DEFAULT)
     times = []
     for seed in (0, 1):
         t0 = time.perf_counter()
@@ -74,17 +75,24 @@ def _first_call_here(path: str, name: str) -> None:
 
 
 def main(names=()) -> None:
-    """Every configuration, or those named."""
+    """Every configuration, or those named; "keypoints" is the defaults on the same motion
+    with simulated detections beside every view (the keypoint benchmark's renders)."""
     configs = {k: v for k, v in CONFIGURATIONS.items() if not names or k in names}
     root = suite.DEFAULT_ROOT
     for views in (1, 3):
         path = suite.render(root, "throw", 0, views, 180)
-        seq = hjm.load_sequence(path)
-        for name, settings in configs.items():
-            runs = measure(seq, settings)
+        runs = [(name, path, settings) for name, settings in configs.items()]
+        if not names or "keypoints" in names:
+            with_keypoints = keypoint_benchmark.render(
+                keypoint_benchmark.ROOT, "throw", 0, views, 180
+            )
+            runs.append(("keypoints", with_keypoints, _DEFAULT))
+        for name, path, settings in runs:
+            seq = hjm.load_sequence(path)
+            times = measure(seq, settings)
             compile_s = first_call(path, name)
             print(
-                f"| {views} | {name} | {np.median(runs):.2f} [{min(runs):.2f}, {max(runs):.2f}] "
+                f"| {views} | {name} | {np.median(times):.2f} [{min(times):.2f}, {max(times):.2f}] "
                 f"| {compile_s:.1f} |",
                 flush=True,
             )

@@ -102,13 +102,21 @@ USE = {"settings": SETTINGS["paper"]}
 def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
     """(start s, once): the start program's first call (compilation included) timed, and a
     function timing one chunk of `frames` frames from the same initial state each call (the
-    first call compiles). A sequence of both arms runs the two-arm program."""
+    first call compiles). A sequence of both arms runs the two-arm program, one with
+    keypoints the program that scores them."""
     settings = settings if settings is not None else USE["settings"]
     options = resolve(n, method, root, settings=settings, views=seq.num_views)
     arms = 2 if seq.arm == "both" else 1
     torso = tracks_torso(seq, options)
+    keypoints = seq.has_keypoints
     static = programs.Static(
-        options.settings.static(), method, options.chain, n, arms=arms, torso=torso
+        options.settings.static(),
+        method,
+        options.chain,
+        n,
+        keypoints=keypoints,
+        arms=arms,
+        torso=torso,
     )
     t0 = time.perf_counter()
     scene, state0 = programs.start_jit(
@@ -123,6 +131,7 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
     jax.block_until_ready(state0)
     start_s = time.perf_counter() - t0
     chunk = jnp.asarray(packed[1 : 1 + frames])
+    detections = jnp.asarray(seq.keypoint_chunk(1, frames)) if keypoints else None
     ts = jnp.arange(1, 1 + frames, dtype=jnp.int32)
     valid = jnp.ones(frames, bool)
     key = jax.random.PRNGKey(0)
@@ -131,7 +140,7 @@ def chunk_timer(seq, packed, method, n, frames, root="fixed", settings=None):
         state = jax.tree.map(jnp.copy, state0)
         jax.block_until_ready(state)
         t0 = time.perf_counter()
-        out = programs.run_chunk_jit(key, state, chunk, None, ts, valid, scene, static=static)
+        out = programs.run_chunk_jit(key, state, chunk, detections, ts, valid, scene, static=static)
         jax.block_until_ready(out)
         return time.perf_counter() - t0
 
