@@ -6,9 +6,8 @@ Each component is a small hashable NamedTuple read by the module it belongs to: 
 terms and its fold), `Search` (annealed layers), `Estimator`, `Refinement`, `Resampling`,
 `Recovery`. `Settings` only groups them. Most fields shape the compiled program and are
 static; the three in `TRACED` (`likelihood.scale` and `keypoint_scale`,
-`recovery.lost_similarity`) are numbers
-the program reads from the scene's arrays, so sequences that differ only in them share one
-compiled program and one batch.
+`recovery.lost_similarity`) are numbers the program reads from the scene's arrays, so
+sequences that differ only in them share one compiled program and one batch.
 
 The settings files of earlier versions named every field flat (`bins = 6`,
 `likelihood_scale = 20.0`): `FLAT` maps those names to their component, and
@@ -579,8 +578,8 @@ FLAT = {
     "resample_threshold": ("resampling", "threshold"),
     "lost_similarity": ("recovery", "lost_similarity"),
 }
-# The fields the compiled program reads as data (from the scene): (component, field).
-# The traced fields by the names of the scene's arrays.
+# The fields the compiled program reads as data (from the scene), by the names `traced` gives
+# them: name -> (component, field).
 TRACED = {
     "likelihood_scale": ("likelihood", "scale"),
     "keypoint_scale": ("likelihood", "keypoint_scale"),
@@ -774,7 +773,7 @@ class Settings(_Components):
         return out
 
     def traced(self) -> dict[str, float]:
-        """The traced fields' values, for the scene's arrays, by their flat names."""
+        """The traced fields' values, for the scene's arrays, by their names in `TRACED`."""
         return {
             name: float(getattr(getattr(self, component), field))
             for name, (component, field) in TRACED.items()

@@ -442,10 +442,10 @@ def _keypoint_scene(settings, ch, keypoints, frames, cams, pose):
 
 def test_template_weight_fades_with_the_shoulders_travel(three_views):
     """`Appearance.template_fade` k: with several views and keypoints the shoulder template's
-    weight is exp(-(d / (k side))^2), d the shoulder estimate's distance from frame 0's and
-    side the template's in mm (frame-0 width x depth / focal length, by hand here); it
-    scales the template's row of the gated weights and no other; one view, no keypoints or
-    k = 0 leave the weight 1."""
+    weight is exp(-(d / (k side))^2), d the previous shoulder estimate's distance from frame
+    0's and side the template's in mm (frame-0 width x depth / focal length, by hand here);
+    it scales the template's row of the gated weights and no other; one view, no keypoints
+    or k = 0 leave the weight 1."""
     frames, cams, truth = three_views
     pose = jnp.asarray(truth[0], jnp.float32)
     ch = chain("tracked")
@@ -461,27 +461,26 @@ def test_template_weight_fades_with_the_shoulders_travel(three_views):
     assert 40 < side < 400, side  # a shoulder template's side, mm
     weight = jax.jit(fading._template_weight)
     for d in (0.0, 0.3 * side, 0.7 * side, 1.5 * side):
-        moved = pose.at[0, 1].add(d)
+        moved = fading.init_state(pose.at[0, 1].add(d))  # the previous estimate moved by d
         want = np.exp(-((d / (0.7 * side)) ** 2))
         assert float(weight(moved)) == pytest.approx(want, abs=1e-5)
     which = tuple(range(len(fading.table.terms)))
     template = [t.region == "template" for t in fading.table.terms]
     assert sum(template) == 1
     state = fading.init_state(pose)
-    assert float(state.template_weight) == 1.0
+    assert float(weight(state)) == 1.0
     full = np.asarray(fading._gated(which, fading.scene.view_weights, state))
-    faded = np.asarray(
-        fading._gated(which, fading.scene.view_weights, state._replace(template_weight=0.25))
-    )
-    np.testing.assert_allclose(faded[template], 0.25 * full[template], rtol=1e-6)
+    moved = fading.init_state(pose.at[0, 1].add(0.7 * side))
+    faded = np.asarray(fading._gated(which, fading.scene.view_weights, moved))
+    np.testing.assert_allclose(faded[template], np.exp(-1.0) * full[template], rtol=1e-6)
     np.testing.assert_array_equal(faded[~np.asarray(template)], full[~np.asarray(template)])
-    moved = pose.at[0, 1].add(side)
     for other in (
         model(Settings(appearance=Appearance(template_fade=0.7)), views=1),
         model(Settings(appearance=Appearance(template_fade=0.7)), keypoints=False),
         model(Settings(appearance=Appearance(template_fade=0.0))),
     ):
         assert not other._fades_templates()
+        moved = other.init_state(pose.at[0, 1].add(side))
         assert float(jax.jit(other._template_weight)(moved)) == 1.0
 
 

@@ -58,14 +58,12 @@ def as_observation(obs) -> Observation:
 
 
 class ArmState(NamedTuple):
-    """What the arm model carries from frame to frame: the velocity model, the reference
-    histograms and templates (the scene's, drifting when `Appearance.drift` > 0), and the
-    templates' weight (`Appearance.template_fade`)."""
+    """What the arm model carries from frame to frame: the velocity model, and the reference
+    histograms and templates (the scene's, drifting when `Appearance.drift` > 0)."""
 
     velocity: VelocityState
     references: Float[Array, "views references cells"]
     templates: Float[Array, "views references samples 4"]
-    template_weight: Float[Array, ""]
 
 
 class ArmModel:
@@ -82,7 +80,7 @@ class ArmModel:
         self.scoring = scoring(settings, chain, keypoints, scene.cameras.R.shape[0])
         self.table = self.scoring.table
         # The table scores keypoints (the sequence has them and their terms weigh).
-        self.keypoint_terms = any(t.kind == "density" for t in self.table.terms)
+        self.keypoint_terms = self.table.scores_keypoints
         variances = jnp.asarray(settings.dynamics.step_variance, jnp.float32)
         self.step_tril = jnp.diag(jnp.sqrt(variances))
         # One view sees little of depth: several settings act differently there.
@@ -116,7 +114,6 @@ class ArmModel:
             init_velocity(estimates, self.settings.dynamics.ar_history),
             self.scene.references,
             self.scene.templates,
-            jnp.ones((), jnp.float32),
         )
 
     def update_state(self, state: ArmState, estimates, lost, obs) -> ArmState:
@@ -125,7 +122,6 @@ class ArmModel:
             velocity=velocity,
             references=self._drift(state.references, estimates, lost, obs),
             templates=self._drift_templates(state.templates, velocity, estimates, lost, obs),
-            template_weight=self._template_weight(estimates),
         )
 
     def _drift(self, references, estimates, lost, obs):
@@ -175,14 +171,15 @@ class ArmModel:
             and any(REGION_KINDS[t.region].compare == "template" for t in self.table.terms)
         )
 
-    def _template_weight(self, estimates) -> Float[Array, ""]:
-        """With several views, the templates' weight for the next frame (`template_fade`):
-        exp(-(d / (template_fade * side))^2), d the shoulder's distance from its frame-0
-        place and side the template's in mm at its frame-0 depth in the first view."""
+    def _template_weight(self, state: ArmState) -> Float[Array, ""]:
+        """With several views and keypoints, the templates' weight (`template_fade`):
+        exp(-(d / (template_fade * side))^2), d the previous estimate's distance from the
+        shoulder's frame-0 place and side the template's in mm at its frame-0 depth in the
+        first view."""
         if not self._fades_templates():
             return jnp.ones((), jnp.float32)
         reach = self.settings.appearance.template_fade * self._template_side()
-        d = jnp.linalg.norm(estimates[0] - self.scene.shoulder)
+        d = jnp.linalg.norm(state.velocity.previous[0] - self.scene.shoulder)
         return jnp.exp(-jnp.square(d / reach)).astype(jnp.float32)
 
     def _template_side(self) -> Float[Array, ""]:
@@ -443,13 +440,13 @@ class ArmModel:
 
     def _gated(self, which, weights, state: ArmState):
         """(T, V) weights of the terms `which`, from (V,) or (T, V) ones, times their gates
-        and, for templates, `state`'s template weight."""
+        and, for templates, their weight at `state` (`_template_weight`)."""
         gates = self.scene.gates[:, np.asarray(which)].T
         if self._fades_templates():
             fades = np.asarray(
                 [REGION_KINDS[self.table.terms[i].region].compare == "template" for i in which]
             )
-            gates = gates * jnp.where(fades[:, None], state.template_weight, 1.0)
+            gates = gates * jnp.where(fades[:, None], self._template_weight(state), 1.0)
         return jnp.broadcast_to(weights, gates.shape) * gates
 
     def _view_scores(self, which, pose, obs, state: ArmState, kind=None):

@@ -103,9 +103,7 @@ def make_scene(
         frame0, cameras, references, templates, geometry, plates=plate, plate_ok=plate_ok
     )
     # Where keypoints are scored, the images' scale gives way to them (`keypoint_scale`).
-    scaled = (
-        "keypoint_scale" if any(t.kind == "density" for t in table.terms) else "likelihood_scale"
-    )
+    scaled = "keypoint_scale" if table.scores_keypoints else "likelihood_scale"
     return Scene(
         cameras=cameras,
         references=references,

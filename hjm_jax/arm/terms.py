@@ -41,6 +41,11 @@ class Table(NamedTuple):
     references: tuple[Term, ...]  # the distinct reference regions, sampled at frame 0
     reference_of: tuple[int, ...]  # per term, its index in `references`
 
+    @property
+    def scores_keypoints(self) -> bool:
+        """Whether the table has keypoint terms (the sequence has keypoints, and they weigh)."""
+        return any(t.kind == "density" for t in self.terms)
+
     def of_factor(self, arm_joint: int) -> tuple[int, ...]:
         """Indices of the terms in the HJM factor of `arm_joint`."""
         return tuple(i for i, t in enumerate(self.terms) if arm_joint in t.factors)
