@@ -493,13 +493,15 @@ class ArmModel:
         return self._gated(which, share_views(scene.view_weights, seen), state)
 
     def score(self, ctx: JointContext, x) -> Scored:
-        """Joint j's factor: its terms differ from joint to joint, so a traced j branches."""
-        return self._switch(ctx.j, self._score_at, ctx, x)
+        """Joint j's factor: its terms differ from joint to joint, so a traced j branches.
+        The evidence (with the person picked among the detections) does not depend on the
+        joint, so it is gathered outside the branches: the program holds it once."""
+        evidence = self._evidence(ctx.obs, ctx.model_state)
+        return self._switch(ctx.j, self._score_at, ctx, x, evidence)
 
-    def _score_at(self, j: int, ctx: JointContext, x) -> Scored:
+    def _score_at(self, j: int, ctx: JointContext, x, evidence: Evidence) -> Scored:
         arm_joint, which, reach = self._factor(j)
         current, state = ctx.current, ctx.model_state
-        evidence = self._evidence(ctx.obs, state)
 
         def per_view(point):
             pose = self._pose_for(arm_joint, point, current, state, reach)
