@@ -152,8 +152,10 @@ def run(paths, views: int, settings: hjm.Settings, particles: int) -> dict:
         "HJM, keypoints alone": lambda s: hjm.track(
             s, particles, settings=keypoints_only(settings)
         ),
-        "HJM, both": lambda s: hjm.track(s, particles, settings=settings),
-        "HJM, both, smoothed": lambda s: hjm.track(s, particles, settings=settings, smooth=True),
+        "HJM, both, forward only": lambda s: hjm.track(
+            s, particles, settings=settings, smooth=False
+        ),
+        "HJM, both (the defaults: smoothed)": lambda s: hjm.track(s, particles, settings=settings),
     }
     rows = {name: [] for name in methods}
     times = {name: [] for name in methods}

@@ -406,14 +406,15 @@ def test_swaps_misses_and_a_second_person_do_not_pull_the_track(detected, scenar
         kp[run, [0, 1]] = kp[run, [1, 0]]
     seq = _with(frames, cam, truth, kp)
     later = np.arange(12, 48)
+    # The forward pass, as the bound was measured (the backward pass is tested apart).
+    run = dict(particles=100, settings=settings, smooth=False)
     errors = [
-        _image_error(hjm.track(seq, particles=100, seed=seed, settings=settings), cam, truth, later)
-        for seed in range(3)
+        _image_error(hjm.track(seq, seed=seed, **run), cam, truth, later) for seed in range(3)
     ]
     assert max(errors) < SCENARIO_BOUND, (scenario, errors)
     shifted = _keypoints(uv + [15.0, 0.0], ouv)
     misled = hjm.track(
-        _with(frames, cam, truth, shifted), particles=100, settings=keypoints_alone()
+        _with(frames, cam, truth, shifted), particles=100, settings=keypoints_alone(), smooth=False
     )
     assert _image_error(misled, cam, truth, later) > SCENARIO_BOUND
 
@@ -438,6 +439,20 @@ def test_the_naive_filter_and_batches_use_keypoints_too(detected):
     alone = [hjm.track(s, particles=30) for s in (clean, clean.without_keypoints())]
     for b, a in zip(both, alone, strict=True):
         np.testing.assert_array_equal(b.joints, a.joints)
+
+
+def test_a_sequence_with_keypoints_is_smoothed_by_default(detected):
+    """At the defaults a sequence with keypoints gets the backward pass: its track is
+    `smooth=True`'s bit for bit, with the smoothed effective sample size beside it; with
+    `smooth=False` the forward pass's, which differs (N = 30, as the batch test above)."""
+    frames, cam, truth, uv, ouv = detected
+    seq = _with(frames, cam, truth, _keypoints(uv, ouv))
+    default = hjm.track(seq, particles=30)
+    asked = hjm.track(seq, particles=30, smooth=True)
+    forward = hjm.track(seq, particles=30, smooth=False)
+    np.testing.assert_array_equal(default.joints, asked.joints)
+    assert "smoothed_ess" in default.info and "smoothed_ess" not in forward.info
+    assert np.abs(default.joints - forward.joints).max() > 0.1
 
 
 def test_a_first_track_with_keypoints_lowers_each_program_once(detected):

@@ -3,6 +3,7 @@
 against loops over particles, chunking, and the arm's bone lengths."""
 
 import json
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +12,8 @@ import pytest
 from test_filters import A, ChainToy, Q, T, kalman, simulate_chain
 
 import hjm_jax as hjm
+from hjm_jax.data.calibration import project_points
+from hjm_jax.data.keypoints import write_keypoints_csv
 from hjm_jax.filters.base import Prior, scan_frames, weighted_mean
 from hjm_jax.filters.hjm import make_hjm_filter
 from hjm_jax.filters.smoother import (
@@ -259,6 +262,42 @@ def test_smooth_command_line(tmp_path, scene_sequence, capsys):
     np.testing.assert_allclose(got, want.info["smoothed_ess"], rtol=1e-5)
 
 
+def _stub(keypoints=True, frames=240, arm="right", torso=False):
+    """What `RunOptions.smooths` reads of a sequence."""
+    return SimpleNamespace(
+        has_keypoints=keypoints, num_frames=frames, arm=arm, has_torso=torso, name="stub"
+    )
+
+
+def test_the_backward_pass_runs_by_default_where_the_sequence_has_keypoints():
+    """`smooth=None` (the default): the backward pass for a sequence with keypoints (the HJM
+    filter, no tracked torso), not for one without, nor for the naive filter; True and False
+    are obeyed whatever the sequence. A recording whose particles would take more than
+    SMOOTH_BY_DEFAULT_BYTES on the host (N (D + 1) float32 and the prior, per joint, arm and
+    frame: 3,296 bytes a joint at N = 200) is tracked forward only, with a warning."""
+    from hjm_jax.errors import HJMWarning
+    from hjm_jax.tracking.options import SMOOTH_BY_DEFAULT_BYTES, resolve
+    from hjm_jax.tracking.stream import backward_pass
+
+    default = resolve()
+    assert default.smooth is None
+    assert default.smooths(_stub()) and not default.smooths(_stub(keypoints=False))
+    assert not resolve(method="naive", root="fixed", particles=10).smooths(_stub())
+    assert resolve(smooth=True).smooths(_stub(keypoints=False))
+    assert not resolve(smooth=False).smooths(_stub())
+    auto = hjm.Settings().torso._replace(use="auto")
+    torso = resolve(settings=hjm.Settings().replace(torso=auto))
+    assert not torso.smooths(_stub(torso=True)) and torso.smooths(_stub())
+    assert default.smooth_bytes(_stub(frames=10)) == 3 * (200 * 4 + 24) * 4 * 10
+    both = _stub(arm="both", frames=10)
+    assert default.smooth_bytes(both) == 2 * default.smooth_bytes(_stub(frames=10))
+    longest = SMOOTH_BY_DEFAULT_BYTES // default.smooth_bytes(_stub(frames=1))
+    assert default.smooths(_stub(frames=longest))
+    with pytest.warns(HJMWarning, match=f"stub: {longest + 1} frames: the backward pass"):
+        assert not backward_pass([_stub(frames=10), _stub(frames=longest + 1)], default)
+    assert backward_pass([_stub(frames=longest + 1)], resolve(smooth=True))
+
+
 def test_dry_run_says_what_smoothing_keeps(tmp_path, scene_sequence, capsys):
     """`--dry-run --smooth` states the host memory the backward pass keeps: N (D + 1) floats
     per joint and frame and the priors, 9.9 KB a frame at N = 200 with three joints."""
@@ -276,4 +315,15 @@ def test_dry_run_says_what_smoothing_keeps(tmp_path, scene_sequence, capsys):
         in out
     )
     assert main(["track", str(folder), "--dry-run"]) == 0
+    assert "backward pass" not in capsys.readouterr().out
+    # With keypoints beside the view it is on by default, and --no-smooth leaves it out.
+    px, _ = project_points(cam, truth[:40])
+    kp = np.zeros((40, 2, 3, 3), np.float32)
+    kp[:, 0, :, :2], kp[:, 0, :, 2] = px, 0.9
+    write_keypoints_csv(folder / "keypoints.csv", kp, "right")
+    assert main(["track", str(folder), "--dry-run"]) == 0
+    assert "backward pass (by default with keypoints; --no-smooth leaves it out): the " in (
+        capsys.readouterr().out
+    )
+    assert main(["track", str(folder), "--dry-run", "--no-smooth"]) == 0
     assert "backward pass" not in capsys.readouterr().out

@@ -61,7 +61,7 @@ def run_batch(
     group: ProcessGroup = distributed.ONE_PROCESS,
     skeleton: str | None = None,
     keypoints: bool = True,
-    smooth: bool = False,
+    smooth: bool | None = None,
 ) -> int:
     """Track every sequence under `folder` into `out`; returns the exit status (0 or 2).
 
@@ -70,7 +70,8 @@ def run_batch(
     `out` is already complete (one row per frame) is not tracked again; its summary row is
     read off that file, as every row is, so the summary equals an uninterrupted run's.
     Keypoints beside the views are evidence unless `keypoints` is False (`skeleton`: their
-    order in OpenPose-style JSON). With `smooth`, every track is smoothed by the backward pass.
+    order in OpenPose-style JSON). `smooth` as `track` takes it: the backward pass for every
+    track (True), none (False), or those with keypoints (None).
     """
     from hjm_jax.tracking.options import check_options, check_smooth
 

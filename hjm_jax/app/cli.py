@@ -105,9 +105,11 @@ def _add_tracking_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--smooth",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="after the forward pass, a backward pass over its particles: each frame's "
-        "estimate uses the frames after it too (the HJM filter only)",
+        "estimate uses the frames after it too (the HJM filter only; default: where the "
+        "sequence has keypoints)",
     )
 
 

@@ -39,7 +39,7 @@ def describe(seq, options: RunOptions) -> str:
         f"seed {options.seed}, {options.chunk_size} frames per chunk",
         f"# estimated memory: {(need + frames) / 2**20:.0f} MiB "
         f"(filter step {need / 2**20:.0f} MiB, frame chunk {frames / 2**20:.0f} MiB)",
-        *([smooth_line(seq, options)] if options.smooth else []),
+        *([smooth_line(seq, options)] if options.smooths(seq) else []),
         "# resolved settings (a file --config reads):",
         settings_to_toml(options.settings).rstrip("\n"),
     ]
@@ -47,13 +47,9 @@ def describe(seq, options: RunOptions) -> str:
 
 
 def smooth_line(seq, options: RunOptions) -> str:
-    """The backward pass's host memory: N (D + 1) float32 per joint, arm and frame, and the
-    priors beside them."""
-    from hjm_jax.joints import sides
-
-    joints = len(options.chain.tracked) * len(sides(seq.arm))
-    per_frame = joints * (options.particles * 4 + 3 + 2 * 9 + 2 + 1) * 4
+    """The backward pass's host memory (`RunOptions.smooth_bytes`)."""
+    why = "--smooth" if options.smooth else "by default with keypoints; --no-smooth leaves it out"
     return (
-        f"# backward pass (--smooth): the particles of every frame kept on the host, "
-        f"{per_frame * seq.num_frames / 2**20:.1f} MiB for this video"
+        f"# backward pass ({why}): the particles of every frame kept on the host, "
+        f"{options.smooth_bytes(seq) / 2**20:.1f} MiB for this video"
     )

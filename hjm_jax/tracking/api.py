@@ -22,7 +22,7 @@ def track(
     *,
     settings: Settings | None = None,
     chunk_size: int = DEFAULT_CHUNK,
-    smooth: bool = False,
+    smooth: bool | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Track:
     """Track the arm of `seq` from its initial pose.
@@ -37,7 +37,9 @@ def track(
         chunk_size: frames per scan; never changes the result, only memory and overhead.
         smooth: after the forward pass, the backward pass (the HJM filter's): every
             frame's estimate uses the frames after it too (`hjm_jax.filters.smoother`);
-            `info["smoothed_ess"]` is its effective sample size.
+            `info["smoothed_ess"]` is its effective sample size. None (the default): where
+            the sequence has keypoints, the one case it was measured to pay in
+            (`RunOptions.smooths`); True or False: always, or never.
         progress: called with the number of frames done after each chunk.
 
     Returns:
@@ -66,7 +68,7 @@ def track_batch(
     settings: Settings | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     batch_size: int = 8,
-    smooth: bool = False,
+    smooth: bool | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[Track]:
     """Track many sequences together: `batch_size` at once, over all local devices.

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hjm_jax.errors import InputError
-from hjm_jax.joints import JOINTS, ROOTS, Chain, chain
+from hjm_jax.joints import JOINTS, ROOTS, Chain, chain, sides
 from hjm_jax.settings import KEYPOINT_REGIONS, Settings
 
 METHODS = ("hjm", "naive")
@@ -24,8 +24,8 @@ def check_positive_whole(name: str, value: Any) -> int:
     return int(value)
 
 
-def check_smooth(smooth: bool, method: str) -> None:
-    """The backward pass runs over the HJM filter's particles only."""
+def check_smooth(smooth: bool | None, method: str) -> None:
+    """The backward pass runs over the HJM filter's particles only (None: where it pays)."""
     if smooth and method != "hjm":
         raise InputError(
             "--smooth: the backward pass runs over the HJM filter's particles "
@@ -91,6 +91,11 @@ def check_memory(particles: int, method: str, root: str, settings: Settings, vie
         )
 
 
+# The backward pass keeps every frame's particles on the host; by default it runs only while
+# they take at most this much (a longer recording is tracked forward only, with a warning).
+SMOOTH_BY_DEFAULT_BYTES = 2 << 30
+
+
 class RunOptions(NamedTuple):
     """Validated tracking options: what `track` and `track_batch` run with."""
 
@@ -100,11 +105,43 @@ class RunOptions(NamedTuple):
     seed: int
     settings: Settings
     chunk_size: int
-    smooth: bool = False  # the backward pass after the forward one (the HJM filter's)
+    # The backward pass after the forward one (the HJM filter's): True, False, or None for
+    # where it was measured to pay, sequences with keypoints (`smooths`).
+    smooth: bool | None = None
 
     @property
     def root(self) -> str:
         return self.chain.root
+
+    def tracks_torso(self, seq) -> bool:
+        """Whether the torso is tracked for `seq` (`Torso.use` "auto", the HJM filter with a
+        tracked shoulder, and init.json holding a torso point beside the arm)."""
+        return (
+            self.settings.torso.use == "auto"
+            and self.method == "hjm"
+            and self.chain.root_tracked
+            and seq.has_torso
+        )
+
+    def smooth_bytes(self, seq, frames: int | None = None) -> int:
+        """Host bytes the backward pass keeps for `seq` (or `frames` of it): per tracked joint
+        of every arm and frame, N (D + 1) float32 and the prior beside them."""
+        joints = len(self.chain.tracked) * len(sides(seq.arm))
+        frames = seq.num_frames if frames is None else frames
+        return joints * (self.particles * 4 + 3 + 2 * 9 + 2 + 1) * 4 * frames
+
+    def smooths(self, seq, frames: int | None = None) -> bool:
+        """Whether `seq` (of `frames` frames) gets the backward pass: as asked, or by
+        default where it has keypoints (the HJM filter, no tracked torso, and the particles
+        within `SMOOTH_BY_DEFAULT_BYTES`; docs/records/2026-12-20-the-whole-recording.md)."""
+        if self.smooth is not None:
+            return self.smooth
+        return (
+            seq.has_keypoints
+            and self.method == "hjm"
+            and not self.tracks_torso(seq)
+            and self.smooth_bytes(seq, frames) <= SMOOTH_BY_DEFAULT_BYTES
+        )
 
 
 def resolve(
@@ -117,7 +154,7 @@ def resolve(
     *,
     views: int = 1,
     at_once: int = 1,
-    smooth: bool = False,
+    smooth: bool | None = None,
 ) -> RunOptions:
     """Validate every tracking option once, at the API's edge (no JAX needed); the memory
     of `at_once` sequences of `views` views in flight is checked too."""
@@ -139,5 +176,11 @@ def resolve(
             )
     check_smooth(smooth, method)
     return RunOptions(
-        particles, method, tracked, int(seed), settings, int(chunk_size), bool(smooth)
+        particles,
+        method,
+        tracked,
+        int(seed),
+        settings,
+        int(chunk_size),
+        None if smooth is None else bool(smooth),
     )

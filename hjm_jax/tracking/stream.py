@@ -161,6 +161,7 @@ def drive(
     # Keypoints are evidence where the sequences have them (a batch groups alike ones).
     with_keypoints = any(s.has_keypoints for s in real)
     with_torso = tracks_torso(lead, options)
+    smooth = backward_pass(real, options)
     static = programs.Static(
         options.settings.static(),
         options.method,
@@ -168,7 +169,7 @@ def drive(
         options.particles,
         with_keypoints,
         len(sides(lead.arm)),
-        options.smooth,
+        smooth,
         with_torso,
     )
     traced = options.settings.traced()
@@ -283,7 +284,7 @@ def drive(
         collect(pending)
         timing["filter_s"] += time.perf_counter() - t0
     smoothed = {}
-    if options.smooth:
+    if smooth:
         t0 = time.perf_counter()
         scenes = scene if isinstance(scene, list) else [scene]
         for b, s in enumerate(seqs):
@@ -305,17 +306,28 @@ def drive(
     ]
 
 
+def backward_pass(seqs: list[Sequence], options: RunOptions) -> bool:
+    """Whether these sequences (run as one program, alike in arms and keypoints) get the
+    backward pass (`RunOptions.smooths`); where only their length keeps it from running by
+    default, a warning says so."""
+    frames = max(s.num_frames for s in seqs)
+    on = options.smooths(seqs[0], frames)
+    if not on and options.smooth is None and options.smooths(seqs[0], 0):
+        size = options.smooth_bytes(seqs[0], frames) / 2**30
+        warnings.warn(
+            f"{seqs[0].name}: {frames} frames: the backward pass would keep {size:.1f} GiB "
+            "on the host; tracked forward only (--smooth runs it anyway)",
+            HJMWarning,
+            stacklevel=2,
+        )
+    return on
+
+
 def tracks_torso(seq: Sequence, options: RunOptions) -> bool:
-    """Whether the torso is tracked (`Torso.use` "auto", the HJM filter with a tracked
-    shoulder, and init.json holding a torso point beside the arm); the backward pass is
-    refused with it."""
-    on = (
-        options.settings.torso.use == "auto"
-        and options.method == "hjm"
-        and options.chain.root_tracked
-        and seq.has_torso
-    )
-    if on and options.smooth:
+    """Whether the torso is tracked (`RunOptions.tracks_torso`); the backward pass, asked
+    for, is refused with it."""
+    on = options.tracks_torso(seq)
+    if on and options.smooth:  # asked for; by default it is left out with a torso
         raise InputError(
             f"{seq.name}: the backward pass (smooth) does not yet run with a tracked torso "
             '(settings torso.use = "off" keeps free shoulders)'
