@@ -457,13 +457,19 @@ def test_a_sequence_with_keypoints_is_smoothed_by_default(detected):
 
 def test_a_first_track_with_keypoints_lowers_each_program_once(detected):
     """As without keypoints (test_tracking): the chunk program compiled ahead takes the
-    chunk's keypoints as the track passes them (N = 23: programs no other test compiles)."""
+    chunk's keypoints as the track passes them, and the backward pass's programs compiled
+    during the forward pass are the ones it runs (N = 23: programs no other test
+    compiles)."""
     frames, cam, truth, uv, ouv = detected
     seq = _with(frames, cam, truth, _keypoints(uv, ouv))
     with program_events() as events:
         hjm.track(seq, particles=23)
     assert events["lower"]["jit(start)"] == 1, events
     assert events["lower"]["jit(run_chunk)"] == 1, events
+    # The backward pass (on by default with keypoints) compiled beside the forward pass,
+    # once: its own calls find both programs compiled.
+    for name in ("jit(last_frame)", "jit(backward_chunk)"):
+        assert events["lower"][name] == 1 and events["compile"][name] == 1, events
 
 
 def test_tracking_works_with_jax_64_bit_mode_on(tmp_path):

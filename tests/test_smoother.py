@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import program_events
 from test_filters import A, ChainToy, Q, T, kalman, simulate_chain
 
 import hjm_jax as hjm
@@ -19,6 +20,7 @@ from hjm_jax.filters.hjm import make_hjm_filter
 from hjm_jax.filters.smoother import (
     Later,
     backward_weights,
+    compile_ahead,
     compose,
     smooth_track,
     transition_log_density,
@@ -182,6 +184,27 @@ def test_chunks_change_nothing(chunk):
     for a, b in zip(want, got, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(want[0][-1], est[-1], atol=1e-3)  # the last frame is its own
+
+
+def test_the_backward_pass_compiled_ahead_compiles_nothing_more():
+    """`compile_ahead` with one frame's shapes compiles the programs `smooth_track` then
+    runs: its own calls lower and compile nothing (chunks of 5: shapes no other test
+    uses), and the answer is the one without it."""
+    model = SmoothedToy()
+    _, ys = simulate_chain(0)
+    est, clouds = forward(model, 64, ys, jax.random.PRNGKey(0))
+    frame = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), clouds)
+    kw = dict(parents=model.parents, point=weighted_mean, chunk=5)
+    with program_events() as ahead:
+        compile_ahead(frame, **kw)
+    assert ahead["compile"]["jit(backward_chunk)"] == 1, ahead
+    anchors = dict(centres=np.zeros((2, 3)), radii=np.zeros(2))
+    with program_events() as events:
+        got = smooth_track(clouds, est, **anchors, **kw)
+    assert not +events["lower"] and not +events["compile"], events
+    want = smooth_track(clouds, est, **anchors, **{**kw, "chunk": T})
+    for a, b in zip(want, got, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
 def test_compose_keeps_bones():

@@ -178,6 +178,32 @@ def programs(parents: tuple[int, ...], point: Callable[[Array, Array], Array]):
     )
 
 
+def compile_ahead(
+    frame: Cloud,
+    *,
+    parents: tuple[int, ...],
+    point: Callable[[Array, Array], Array],
+    chunk: int = 64,
+) -> None:
+    """Compile `smooth_track`'s two programs for clouds each of whose frames has the shapes
+    of `frame` (a Cloud of `jax.ShapeDtypeStruct`s, one frame), so that its calls find them
+    compiled: what a host thread may do while the forward pass runs (XLA releases the GIL)."""
+    start, run = programs(tuple(parents), point)
+    joints, dim = frame.particles.shape[0], frame.particles.shape[-1]
+    f32 = jnp.float32
+    points = jax.ShapeDtypeStruct((joints, dim), f32)
+    radii = jax.ShapeDtypeStruct((joints,), f32)
+    first = start.trace(frame, points, points, radii)
+    first.lower().compile()
+    later = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), first.out_info[0]
+    )
+    part = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape), a.dtype), frame)
+    estimates = jax.ShapeDtypeStruct((chunk, joints, dim), f32)
+    valid = jax.ShapeDtypeStruct((chunk,), jnp.bool_)
+    run.trace(later, part, estimates, valid, points, radii).lower().compile()
+
+
 def smooth_track(
     clouds: Cloud,
     estimates: np.ndarray,

@@ -244,8 +244,10 @@ def drive(
     if progress:
         progress(len(real))
     estimates, infos = [], []
+    backward = None  # the backward pass's programs, compiling beside the forward pass
 
     def collect(pending):
+        nonlocal backward
         n, out = pending
         got = jax.device_get(out)
         if isinstance(got, list):  # one result per device: stack the batch axis
@@ -253,6 +255,18 @@ def drive(
         est, info = got
         estimates.append(est)
         infos.append(info)
+        if smooth and backward is None:  # one frame of one arm: (entries, chunk[, arms], ...)
+            frame = jax.tree.map(
+                lambda a: jax.ShapeDtypeStruct(a.shape[2 + (static.arms > 1) :], a.dtype),
+                info.cloud,
+            )
+            backward = _compiler.submit(
+                smoother.compile_ahead,
+                frame,
+                parents=options.chain.parents,
+                point=programs.point_estimator(static.settings),
+                chunk=options.chunk_size,
+            )
         if progress:
             progress(n)
 
@@ -286,6 +300,8 @@ def drive(
     smoothed = {}
     if smooth:
         t0 = time.perf_counter()
+        if backward is not None:
+            backward.result()
         scenes = scene if isinstance(scene, list) else [scene]
         for b, s in enumerate(seqs):
             if s is not None:
