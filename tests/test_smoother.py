@@ -295,11 +295,12 @@ def _stub(keypoints=True, frames=240, arm="right", torso=False):
 def test_the_backward_pass_runs_by_default_where_the_sequence_has_keypoints():
     """`smooth=None` (the default): the backward pass for a sequence with keypoints (the HJM
     filter, no tracked torso), not for one without, nor for the naive filter; True and False
-    are obeyed whatever the sequence. A recording whose particles would take more than
-    SMOOTH_BY_DEFAULT_BYTES on the host (N (D + 1) float32 and the prior, per joint, arm and
-    frame: 3,296 bytes a joint at N = 200) is tracked forward only, with a warning."""
+    are obeyed whatever the sequence. A recording whose particles would take more than its
+    share of `smooth_bound` on the host (N (D + 1) float32 and the prior, per joint, arm and
+    frame: 3,296 bytes a joint at N = 200; the bound shared by the sequences tracked at
+    once) is tracked forward only, with a warning."""
     from hjm_jax.errors import HJMWarning
-    from hjm_jax.tracking.options import SMOOTH_BY_DEFAULT_BYTES, resolve
+    from hjm_jax.tracking.options import SMOOTH_BY_DEFAULT_BYTES, resolve, smooth_bound
     from hjm_jax.tracking.stream import backward_pass
 
     default = resolve()
@@ -314,11 +315,15 @@ def test_the_backward_pass_runs_by_default_where_the_sequence_has_keypoints():
     assert default.smooth_bytes(_stub(frames=10)) == 3 * (200 * 4 + 24) * 4 * 10
     both = _stub(arm="both", frames=10)
     assert default.smooth_bytes(both) == 2 * default.smooth_bytes(_stub(frames=10))
-    longest = SMOOTH_BY_DEFAULT_BYTES // default.smooth_bytes(_stub(frames=1))
+    assert smooth_bound() <= SMOOTH_BY_DEFAULT_BYTES and smooth_bound(4) == smooth_bound() // 4
+    longest = smooth_bound() // default.smooth_bytes(_stub(frames=1))
     assert default.smooths(_stub(frames=longest))
     with pytest.warns(HJMWarning, match=f"stub: {longest + 1} frames: the backward pass"):
         assert not backward_pass([_stub(frames=10), _stub(frames=longest + 1)], default)
     assert backward_pass([_stub(frames=longest + 1)], resolve(smooth=True))
+    assert backward_pass([_stub(frames=longest // 4)], default, at_once=4)
+    with pytest.warns(HJMWarning, match="tracked forward only"):
+        assert not backward_pass([_stub(frames=longest // 2)], default, at_once=4)
 
 
 def test_dry_run_says_what_smoothing_keeps(tmp_path, scene_sequence, capsys):

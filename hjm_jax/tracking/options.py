@@ -92,8 +92,15 @@ def check_memory(particles: int, method: str, root: str, settings: Settings, vie
 
 
 # The backward pass keeps every frame's particles on the host; by default it runs only while
-# they take at most this much (a longer recording is tracked forward only, with a warning).
+# they take at most this much, and a quarter of the machine's memory, shared by the
+# sequences tracked at once (a longer recording is tracked forward only, with a warning).
 SMOOTH_BY_DEFAULT_BYTES = 2 << 30
+
+
+def smooth_bound(streams: int = 1) -> int:
+    """Host bytes one of `streams` sequences tracked at once may keep for the backward pass
+    it gets by default."""
+    return min(SMOOTH_BY_DEFAULT_BYTES, _physical_memory() // 4) // max(streams, 1)
 
 
 class RunOptions(NamedTuple):
@@ -130,17 +137,18 @@ class RunOptions(NamedTuple):
         frames = seq.num_frames if frames is None else frames
         return joints * (self.particles * 4 + 3 + 2 * 9 + 2 + 1) * 4 * frames
 
-    def smooths(self, seq, frames: int | None = None) -> bool:
-        """Whether `seq` (of `frames` frames) gets the backward pass: as asked, or by
-        default where it has keypoints (the HJM filter, no tracked torso, and the particles
-        within `SMOOTH_BY_DEFAULT_BYTES`; docs/records/2026-12-20-the-whole-recording.md)."""
+    def smooths(self, seq, frames: int | None = None, streams: int = 1) -> bool:
+        """Whether `seq` (of `frames` frames, one of `streams` sequences tracked at once)
+        gets the backward pass: as asked, or by default where it has keypoints (the HJM
+        filter, no tracked torso, and the particles within `smooth_bound(streams)`;
+        docs/records/2026-12-20-the-whole-recording.md)."""
         if self.smooth is not None:
             return self.smooth
         return (
             seq.has_keypoints
             and self.method == "hjm"
             and not self.tracks_torso(seq)
-            and self.smooth_bytes(seq, frames) <= SMOOTH_BY_DEFAULT_BYTES
+            and self.smooth_bytes(seq, frames) <= smooth_bound(streams)
         )
 
 

@@ -29,7 +29,7 @@ from hjm_jax.errors import HJMWarning, InputError
 from hjm_jax.filters import smoother
 from hjm_jax.joints import sides, torso_names
 from hjm_jax.tracking import programs
-from hjm_jax.tracking.options import RunOptions
+from hjm_jax.tracking.options import RunOptions, smooth_bound
 
 
 class Stopped(Exception):
@@ -148,11 +148,13 @@ def drive(
     *,
     sharded: bool = False,
     stop: threading.Event | None = None,
+    streams: int = 1,
 ) -> list[Track]:
     """Track sequences (None = an empty padding entry) chunk by chunk.
 
     Unsharded, `seqs` holds one sequence and the single-sequence programs run; sharded,
-    every array gains a leading batch axis, one sequence per local device.
+    every array gains a leading batch axis, one sequence per local device. `streams`: how
+    many such calls run at once (they share the host memory of the backward pass).
     """
     real = [s for s in seqs if s is not None]
     lead = real[0]
@@ -161,7 +163,7 @@ def drive(
     # Keypoints are evidence where the sequences have them (a batch groups alike ones).
     with_keypoints = any(s.has_keypoints for s in real)
     with_torso = tracks_torso(lead, options)
-    smooth = backward_pass(real, options)
+    smooth = backward_pass(real, options, streams * len(seqs))
     static = programs.Static(
         options.settings.static(),
         options.method,
@@ -322,17 +324,19 @@ def drive(
     ]
 
 
-def backward_pass(seqs: list[Sequence], options: RunOptions) -> bool:
-    """Whether these sequences (run as one program, alike in arms and keypoints) get the
-    backward pass (`RunOptions.smooths`); where only their length keeps it from running by
-    default, a warning says so."""
+def backward_pass(seqs: list[Sequence], options: RunOptions, at_once: int = 1) -> bool:
+    """Whether these sequences (run as one program, alike in arms and keypoints; `at_once`
+    sequences tracked at the same time in all) get the backward pass
+    (`RunOptions.smooths`); where only their length keeps it from running by default, a
+    warning says so."""
     frames = max(s.num_frames for s in seqs)
-    on = options.smooths(seqs[0], frames)
+    on = options.smooths(seqs[0], frames, at_once)
     if not on and options.smooth is None and options.smooths(seqs[0], 0):
         size = options.smooth_bytes(seqs[0], frames) / 2**30
         warnings.warn(
             f"{seqs[0].name}: {frames} frames: the backward pass would keep {size:.1f} GiB "
-            "on the host; tracked forward only (--smooth runs it anyway)",
+            f"on the host, over {smooth_bound(at_once) / 2**30:.1f} GiB; tracked forward "
+            "only (--smooth runs it anyway)",
             HJMWarning,
             stacklevel=2,
         )
@@ -483,7 +487,14 @@ def run_streams(
         try:
             if stop.is_set():
                 raise Stopped
-            return drive(batch, options, progress and report, sharded=width > 1, stop=stop)
+            return drive(
+                batch,
+                options,
+                progress and report,
+                sharded=width > 1,
+                stop=stop,
+                streams=streams,
+            )
         except BaseException:
             stop.set()  # the other streams stop at their next chunk
             raise
