@@ -140,6 +140,8 @@ def test_compiler_options_this_jaxlib_does_not_know_are_left_out():
     assert not programs._known_option("xla_cpu_no_such_option_anywhere", True)
     assert programs._known_option("xla_cpu_use_fusion_emitters", False)
     assert set(programs.compiler_options(False)) == set(programs.COMPILER_OPTIONS)
+    start = programs.compiler_options(False, start=True)
+    assert start == {**programs.compiler_options(False), **programs.START_OPTIONS}
 
 
 def test_info_diagnostics(seq, tmp_path):

@@ -274,11 +274,20 @@ COMPILER_OPTIONS = {
 }
 
 
+# The start program runs once a sequence: compiled without LLVM's optimisations it takes
+# about 0.2 s less (0.35 s instead of 0.56 alone, and it compiles beside the chunk program's
+# tracing on the first call), and runs in 1.4 ms instead of 0.7
+# (docs/records/2026-12-20-where-compilation-goes.md).
+START_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
 @functools.cache
-def compiler_options(fast_frames: bool = False) -> dict[str, Any]:
+def compiler_options(fast_frames: bool = False, start: bool = False) -> dict[str, Any]:
     """The programs' compiler options (`COMPILER_OPTIONS`, with the fusion emitters for
-    `fast_frames`), those this jaxlib knows."""
+    `fast_frames`, and `START_OPTIONS` for the start program), those this jaxlib knows."""
     wanted = {**COMPILER_OPTIONS, "xla_cpu_use_fusion_emitters": fast_frames}
+    if start:
+        wanted.update(START_OPTIONS)
     return {name: value for name, value in wanted.items() if _known_option(name, value)}
 
 
@@ -295,11 +304,11 @@ def _known_option(name: str, value: Any) -> bool:
 
 class _Program:
     """A program jitted for the compiler options its `Static` asks for (`compiler_options`:
-    the chunk program follows `Compile.fast_frames`, the start program never needs it),
-    each created at its first use; called and traced as the jitted function."""
+    the chunk program follows `Compile.fast_frames`, the start program has its own), each
+    created at its first use; called and traced as the jitted function."""
 
-    def __init__(self, fun, fast=lambda static: False, **jit_kwargs):
-        self._fun, self._fast, self._kwargs = fun, fast, jit_kwargs
+    def __init__(self, fun, fast=lambda static: False, start=False, **jit_kwargs):
+        self._fun, self._fast, self._start, self._kwargs = fun, fast, start, jit_kwargs
         self._jits: dict[bool, Any] = {}
         self._lock = threading.Lock()  # streams on several host threads share one jit
 
@@ -310,7 +319,7 @@ class _Program:
                 self._jits[fast] = jax.jit(
                     self._fun,
                     static_argnames="static",
-                    compiler_options=compiler_options(fast),
+                    compiler_options=compiler_options(fast, self._start),
                     **self._kwargs,
                 )
             return self._jits[fast]
@@ -322,7 +331,7 @@ class _Program:
         return self.jitted(static).trace(*args, static=static, **kwargs)
 
 
-start_jit = _Program(start)
+start_jit = _Program(start, start=True)
 run_chunk_jit = _Program(
     run_chunk, fast=lambda static: static.settings.compile.fast_frames, donate_argnames="state"
 )
