@@ -198,7 +198,8 @@ def test_the_backward_pass_compiled_ahead_compiles_nothing_more():
     with program_events() as ahead:
         compile_ahead(frame, **kw)
     assert ahead["compile"]["jit(backward_chunk)"] == 1, ahead
-    anchors = dict(centres=np.zeros((2, 3)), radii=np.zeros(2))
+    # float32 anchors: float64 ones would compile a conversion (not the backward pass's).
+    anchors = dict(centres=np.zeros((2, 3), np.float32), radii=np.zeros(2, np.float32))
     with program_events() as events:
         got = smooth_track(clouds, est, **anchors, **kw)
     assert not +events["lower"] and not +events["compile"], events
