@@ -340,3 +340,10 @@ def scan_frames(
         return new_state, (new_state.estimates, info)
 
     return lax.scan(_step, state, (observations, frame_indices, valid))
+
+
+def shape_of(x) -> jax.ShapeDtypeStruct:
+    """An array's shape and dtype alone, as a program sees an uncommitted argument: a traced
+    program's `out_info` carries a sharding, and a shape with one lowers to another module
+    (so a program compiled ahead from it would be compiled again at its call)."""
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))

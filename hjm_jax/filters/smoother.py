@@ -30,7 +30,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
-from hjm_jax.filters.base import Cloud, Prior, effective_sample_size
+from hjm_jax.filters.base import Cloud, Prior, effective_sample_size, shape_of
 
 
 class Later(NamedTuple):
@@ -195,9 +195,7 @@ def compile_ahead(
     radii = jax.ShapeDtypeStruct((joints,), f32)
     first = start.trace(frame, points, points, radii)
     first.lower().compile()
-    later = jax.tree.map(
-        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), first.out_info[0]
-    )
+    later = jax.tree.map(shape_of, first.out_info[0])
     part = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape), a.dtype), frame)
     estimates = jax.ShapeDtypeStruct((chunk, joints, dim), f32)
     valid = jax.ShapeDtypeStruct((chunk,), jnp.bool_)

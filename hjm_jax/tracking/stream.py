@@ -27,6 +27,7 @@ from hjm_jax.data.sequence import Sequence, aligned_empty
 from hjm_jax.data.track import Track
 from hjm_jax.errors import HJMWarning, InputError
 from hjm_jax.filters import smoother
+from hjm_jax.filters.base import shape_of
 from hjm_jax.joints import sides, torso_names
 from hjm_jax.tracking import programs
 from hjm_jax.tracking.options import RunOptions, smooth_bound
@@ -38,11 +39,6 @@ class Stopped(Exception):
 
 # Programs compile on these host threads while the host goes on (XLA releases the GIL).
 _compiler = ThreadPoolExecutor(2, thread_name_prefix="hjm-compile")
-
-
-def _shape_of(x) -> jax.ShapeDtypeStruct:
-    """An argument's shape and dtype alone, as the programs see an uncommitted array."""
-    return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
 
 
 class _OneDevice:
@@ -74,7 +70,7 @@ class _OneDevice:
         if ahead is not None:  # the shapes of a chunk's (frames, keypoints, ts, valid)
             start = programs.start_jit.trace(*args, static=static)
             start_compiled = _compiler.submit(start.lower().compile)
-            scene, state = jax.tree.map(_shape_of, start.out_info)
+            scene, state = jax.tree.map(shape_of, start.out_info)
             chunk = programs.run_chunk_jit.trace(key, state, *ahead, scene, static=static)
             self.chunk_compiled = _compiler.submit(chunk.lower().compile)
             start_compiled.result()
