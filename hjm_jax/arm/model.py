@@ -525,15 +525,18 @@ class ArmModel:
         floor = jnp.where(seen, self.lost_similarity, -jnp.inf)
         return scored._replace(similarity=jnp.maximum(scored.similarity, floor))
 
-    def soft_log_likelihood(self, ctx: JointContext, weights):
+    def soft_log_likelihood(self, ctx: JointContext, weights, evidence: Evidence | None = None):
         """Joint j's factor as a differentiable function of its position: soft histograms,
-        bilinear sampling, the views weighted by `weights` (T, V)."""
+        bilinear sampling, the views weighted by `weights` (T, V); `evidence` the frame's
+        (`_evidence`, gathered here if not given)."""
         arm_joint, which, reach = self._factor(ctx.j)
         terms = self._terms(which)
+        if evidence is None:
+            evidence = self._evidence(ctx.obs, ctx.model_state)
 
         def ll(point):
             pose = self._pose_for(arm_joint, point, ctx.current, ctx.model_state, reach)
-            per = self._view_scores(which, pose, ctx.obs, ctx.model_state, kind="soft")
+            per = view_scores(self.scoring, which, evidence, pose, kind="soft")
             return self._fold(which, reduce_views(terms, per, weights), weights)[0]
 
         return ll
@@ -570,11 +573,13 @@ class ArmModel:
         likelihood, the views weighted at the estimate (`refine.refine`)."""
         if self.settings.refinement.steps == 0:
             return estimate, jnp.zeros((), estimate.dtype)
-        return self._switch(ctx.j, self._refine_at, ctx, estimate)
+        evidence = self._evidence(ctx.obs, ctx.model_state)  # as `score`: once, not per branch
+        return self._switch(ctx.j, self._refine_at, ctx, estimate, evidence)
 
-    def _refine_at(self, j: int, ctx: JointContext, estimate):
+    def _refine_at(self, j: int, ctx: JointContext, estimate, evidence: Evidence):
         ctx = ctx._replace(j=j)
         arm_joint, which, reach = self._factor(j)
         at = self._pose_for(arm_joint, estimate, ctx.current, ctx.model_state, reach)
-        ll = self.soft_log_likelihood(ctx, self.view_weights(which, at, ctx.model_state))
+        weights = self.view_weights(which, at, ctx.model_state)
+        ll = self.soft_log_likelihood(ctx, weights, evidence)
         return refine(self.settings.refinement, ll, estimate, self._sphere(arm_joint, ctx.current))
