@@ -32,9 +32,13 @@ from hjm_jax.scenes.synth import synthesise
 ROOT = Path("/tmp/hjm-both-arms")
 
 
-def render(path: Path, views: int, seed: int, frames: int, arm: str = "both") -> Path:
-    """A realistic sequence of a motion file's `arm` (both arms here; cached by name)."""
-    out = ROOT / f"{path.stem}-{arm}-s{seed}-v{views}-f{frames}"
+def render(
+    path: Path, views: int, seed: int, frames: int, arm: str = "both", keypoints: str | None = None
+) -> Path:
+    """A realistic sequence of a motion file's `arm` (both arms here; cached by name), with the
+    simulated detector's `keypoints` ("csv", "openpose") beside every view if asked."""
+    kind = f"-kp{keypoints}" if keypoints else ""
+    out = ROOT / f"{path.stem}-{arm}-s{seed}-v{views}-f{frames}{kind}"
     if (out / "truth.csv").is_file():
         return out
     points = {k: v[:frames] for k, v in read_motion(path, arm).items()}
@@ -47,6 +51,7 @@ def render(path: Path, views: int, seed: int, frames: int, arm: str = "both") ->
         arm=arm,
         distance=(3000.0, 5000.0),
         clothing="plain",
+        keypoints=keypoints,
     )
     return out
 

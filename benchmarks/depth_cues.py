@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from offline import render
+from both_arms import render
 
 from hjm_jax.data.calibration import project_points
 from hjm_jax.data.camera_files import load_camera
@@ -94,7 +94,8 @@ def main(argv=None) -> None:
     print("|---|" + "---|" * len(names))
     rows = {}
     for path in files:
-        camera = load_camera(render(path, 1, args.frames) / "camera.json")
+        folder = render(path, 1, 0, args.frames, arm="both", keypoints="csv")
+        camera = load_camera(folder / "camera.json")
         points = {k: v[: args.frames] for k, v in read_motion(path, "both").items()}
         rows[path.stem] = e = cue_errors(points, camera, rng)
         print(
@@ -106,6 +107,8 @@ def main(argv=None) -> None:
         ("walks, jogs, boxing", lambda m: not any(s in m for s in IN_PLACE)),
     ):
         sel = [e for m, e in rows.items() if keep(m)]
+        if not sel:
+            continue
         cells = [
             f"{np.mean([e[n][0] for e in sel]):.0f} ({np.mean([e[n][1] for e in sel]):.0f})"
             for n in names

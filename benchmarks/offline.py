@@ -27,43 +27,14 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from both_arms import errors
+from both_arms import errors, render
 from plates import with_plates
 from run import machine
 
 import hjm_jax as hjm
-from hjm_jax.scenes.motions import read_motion
-from hjm_jax.scenes.synth import synthesise
 
-ROOT = Path("/tmp/hjm-offline")
-
-
-def render(path: Path, views: int, frames: int) -> Path:
-    """A realistic sequence of both arms of a motion file with csv keypoints (cached)."""
-    out = ROOT / f"{path.stem}-v{views}-f{frames}"
-    if (out / "truth.csv").is_file():
-        return out
-    points = {k: v[:frames] for k, v in read_motion(path, "both").items()}
-    synthesise(
-        points,
-        out,
-        views=views,
-        seed=2000,
-        background="photo",
-        arm="both",
-        distance=(3000.0, 5000.0),
-        clothing="plain",
-        keypoints="csv",
-    )
-    return out
-
-
-WAYS = [
-    (evidence, plates, smooth)
-    for evidence, plates, smooth in itertools.product(
-        ("images", "keypoints"), (False, True), (False, True)
-    )
-]
+# (evidence, plates, smooth) of every way tracked.
+WAYS = list(itertools.product(("images", "keypoints"), (False, True), (False, True)))
 
 
 def name(way) -> str:
@@ -87,7 +58,8 @@ def main(argv=None) -> None:
     for views in args.views:
         print(f"\n{views} view(s): shoulder / elbow / wrist, mm (px in view 0)")
         for path in files:
-            full = hjm.load_sequence(render(path, views, args.frames), arm="right")
+            folder = render(path, views, 0, args.frames, arm="both", keypoints="csv")
+            full = hjm.load_sequence(folder, arm="right")
             still = np.broadcast_to(full.truth[:1], full.truth.shape)
             nothing = errors(full.cameras[0], still, full.truth)
             runs.append(dict(views=views, motion=path.stem, way="nothing", seed=-1, e=nothing))
