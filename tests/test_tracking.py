@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from helpers import count_compiles, program_events, rendered_sequence
@@ -132,16 +133,44 @@ def test_fast_frames_compiles_the_chunk_program_with_the_fusion_emitters(seq):
     )
 
 
-def test_compiler_options_this_jaxlib_does_not_know_are_left_out():
+def test_compiler_options_this_jaxlib_does_not_know_are_left_out(monkeypatch):
     """The programs' XLA options are experimental flags: one that a jaxlib does not know
     would fail every compilation, so it is left out; those it knows are kept."""
     from hjm_jax.tracking import programs
 
-    assert not programs._known_option("xla_cpu_no_such_option_anywhere", True)
-    assert programs._known_option("xla_cpu_use_fusion_emitters", False)
+    unknown = "xla_cpu_no_such_option_anywhere"
+    assert not programs._known_options(((unknown, True),))
+    assert not programs._known_options((("xla_cpu_use_fusion_emitters", False), (unknown, True)))
+    assert programs._known_options((("xla_cpu_use_fusion_emitters", False),))
     assert set(programs.compiler_options(False)) == set(programs.COMPILER_OPTIONS)
     start = programs.compiler_options(False, start=True)
     assert start == {**programs.compiler_options(False), **programs.START_OPTIONS}
+    # Among known ones, an unknown option is left out and the others kept.
+    monkeypatch.setitem(programs.COMPILER_OPTIONS, unknown, True)
+    programs.compiler_options.cache_clear()
+    try:
+        got = programs.compiler_options(False)
+    finally:
+        programs.compiler_options.cache_clear()
+    assert unknown not in got and set(got) == set(programs.COMPILER_OPTIONS) - {unknown}
+
+
+def test_the_sequence_key_is_prng_key_of_the_seed():
+    """The key built on the host is `jax.random.PRNGKey(seed)` bit for bit over the seeds'
+    range; another default PRNG implementation gets its own `PRNGKey`."""
+    from hjm_jax.tracking import programs
+
+    for seed in (0, 1, 7, 12345, 2**31 - 1, 2**31, 2**32 - 1):
+        got = programs.sequence_key(seed)
+        np.testing.assert_array_equal(got, jax.random.PRNGKey(seed), err_msg=str(seed))
+        assert got.dtype == jax.random.PRNGKey(seed).dtype
+    impl = jax.config.jax_default_prng_impl
+    jax.config.update("jax_default_prng_impl", "rbg")
+    try:
+        np.testing.assert_array_equal(programs.sequence_key(5), jax.random.PRNGKey(5))
+        assert programs.sequence_key(5).shape == (4,)
+    finally:
+        jax.config.update("jax_default_prng_impl", impl)
 
 
 def test_info_diagnostics(seq, tmp_path):

@@ -288,18 +288,31 @@ def compiler_options(fast_frames: bool = False, start: bool = False) -> dict[str
     wanted = {**COMPILER_OPTIONS, "xla_cpu_use_fusion_emitters": fast_frames}
     if start:
         wanted.update(START_OPTIONS)
-    return {name: value for name, value in wanted.items() if _known_option(name, value)}
+    # One probe for every option of both programs (each probe compiles a small program); one
+    # by one if one is unknown.
+    if _known_options(tuple({**COMPILER_OPTIONS, **START_OPTIONS}.items())):
+        return wanted
+    return {name: value for name, value in wanted.items() if _known_options(((name, value),))}
 
 
 @functools.cache
-def _known_option(name: str, value: Any) -> bool:
+def _known_options(options: tuple[tuple[str, Any], ...]) -> bool:
     try:
-        jax.jit(lambda x: x + 1.0).lower(np.float32(0.0)).compile({name: value})
+        jax.jit(lambda x: x + 1.0).lower(np.float32(0.0)).compile(dict(options))
     except Exception as e:  # JaxRuntimeError: INVALID_ARGUMENT: No such compile option
         if "No such compile option" in str(e):
             return False
         raise
     return True
+
+
+def sequence_key(seed: int) -> np.ndarray | jax.Array:
+    """`jax.random.PRNGKey(seed)` (0 <= seed < 2^64), built on the host for the default
+    threefry keys: `PRNGKey` compiles two small programs at its first call, 0.1-0.15 s of a
+    first call."""
+    if jax.config.jax_default_prng_impl == "threefry2x32":
+        return np.array([seed >> 32, seed & 0xFFFFFFFF], np.uint32)
+    return jax.random.PRNGKey(seed)
 
 
 class _Program:

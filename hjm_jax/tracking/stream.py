@@ -233,7 +233,7 @@ def drive(
         traced,
         plates,
         torsos,
-        jax.random.PRNGKey(options.seed),
+        programs.sequence_key(options.seed),
         static,
         ahead,
     )
