@@ -395,6 +395,11 @@ class Likelihood(NamedTuple):
             than about sqrt(-2 log(outlier)) stds is an outlier, whatever its distance.
         keypoint_swap: the prior probability that a detection of the other arm is this one
             (detectors swap left and right): the nearer of the two explains a hypothesis.
+        keypoint_lost_confidence: a joint its detections see is lost (`Recovery`) where the
+            particle the weights prefer misses every detection of at least this confidence,
+            beyond the distance where their density meets the outlier floor (about 3 stds):
+            the track has left the detections, and its search widens until it finds them
+            again (docs/records/2026-12-20-keypoints-flag-lost-tracks.md); above 1: never.
         plate_contrast: a "foreground" sample this far from the background plate's colour
             (a share of the RGB cube's diagonal) counts as wholly unlike it.
     """
@@ -409,6 +414,7 @@ class Likelihood(NamedTuple):
     keypoint_std: float = 60.0
     keypoint_outlier: float = 0.01
     keypoint_swap: float = 0.1
+    keypoint_lost_confidence: float = 0.5
     plate_contrast: float = 0.1
 
 
@@ -699,6 +705,8 @@ class Settings(_Components):
             )
         if not 0 <= lk.keypoint_swap < 1:
             raise InputError("settings.likelihood.keypoint_swap: must be in [0, 1)")
+        if not lk.keypoint_lost_confidence >= 0:
+            raise InputError("settings.likelihood.keypoint_lost_confidence: must be at least 0")
         if not 0 < r.width_edge < 1:
             raise InputError("settings.regions.width_edge: must be between 0 and 1")
         if not 0 <= p.image_fraction < 1 or not 0 <= p.keypoint_fraction < 1:

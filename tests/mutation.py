@@ -60,6 +60,7 @@ TARGETS = {
         {
             "update_spread",
             "best_of",
+            "lost_at",
             "safe_log_likelihood",
             "effective_sample_size",
             "resample_particles",

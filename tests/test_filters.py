@@ -9,6 +9,8 @@ import pytest
 from hjm_jax.filters.base import (
     ChainModel,
     Scored,
+    best_of,
+    lost_at,
     resample_particles,
     reweight,
     scan_frames,
@@ -170,6 +172,20 @@ def test_lost_flags_follow_the_best_similarity_and_diagnostics_are_sane(threshol
         assert 0 < lost.sum() < lost.size, lost.sum()
     else:
         assert lost.all() == (threshold > 0) and lost.any() == (threshold > 0)
+
+
+def test_a_joint_is_lost_by_the_particle_its_weights_prefer():
+    """`lost_at` reads the similarity of the particle the weights prefer, not the one of
+    the highest likelihood: a particle the motion model does not reach (a proposal's
+    correction far below 0) cannot keep a joint found, nor flag it lost."""
+    scored = Scored(jnp.asarray([0.0, 5.0, 1.0]), jnp.asarray([0.9, 0.1, 0.8]))
+    _, (top_ll, top_sim) = best_of(scored)
+    assert float(top_ll) == 5.0 and float(top_sim) == pytest.approx(0.1)
+    unreached = jnp.asarray([0.0, -50.0, 0.0])
+    assert not bool(lost_at(scored, scored.log_likelihood + unreached, 0.3))
+    assert bool(lost_at(scored, scored.log_likelihood, 0.3))
+    lost_found = Scored(scored.log_likelihood, jnp.asarray([0.1, 0.9, 0.2]))
+    assert bool(lost_at(lost_found, lost_found.log_likelihood + unreached, 0.3))
 
 
 def test_padded_frames_leave_state_untouched():

@@ -16,7 +16,7 @@ from helpers import program_events, rendered_sequence, swing_motion
 import hjm_jax as hjm
 from hjm_jax.arm import seeding
 from hjm_jax.arm.projection import stack
-from hjm_jax.arm.terms import keypoint_density, pick_person
+from hjm_jax.arm.terms import keypoint_density, keypoint_misses, pick_person
 from hjm_jax.data.calibration import camera_from_dict, project_points
 from hjm_jax.data.keypoints import (
     MAX_PEOPLE,
@@ -76,6 +76,41 @@ def test_density_matches_numpy_and_is_robust():
     assert float(
         density(LK, jnp.asarray([[100.0, 50.0]]), jnp.asarray(hit), jnp.ones(1))[0]
     ) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_joint_misses_its_detections_only_beyond_the_floor_of_every_confident_one():
+    """`keypoint_misses` against a NumPy loop over random projections and detections: a
+    joint misses where some view has a detection of confidence >= `keypoint_lost_confidence`
+    and in every such view both Gaussians (this arm's, the other's) have fallen below the
+    outlier floor; nothing is missed without a confident detection."""
+    rng = np.random.default_rng(1)
+    density = jax.jit(keypoint_density, static_argnums=0)
+    misses = jax.jit(keypoint_misses, static_argnums=0)
+    swap, floor, min_conf = LK.keypoint_swap, LK.keypoint_outlier, LK.keypoint_lost_confidence
+    seen = set()
+    for _ in range(200):
+        v = int(rng.integers(1, 4))
+        uv = rng.uniform(0, 200, (v, 2))
+        det = np.concatenate([rng.uniform(0, 200, (v, 2, 2)), rng.uniform(0, 1, (v, 2, 1))], -1)
+        det[rng.random((v, 2)) < 0.2, 2] = 0.0
+        near = rng.random(v) < 0.3
+        det[near, 0, :2] = uv[near] + rng.normal(0, 10, (near.sum(), 2))
+        std = rng.uniform(5, 20, v)
+        dens = density(LK, *(jnp.asarray(a, jnp.float32) for a in (uv, det, std)))
+        got = bool(misses(LK, dens, jnp.asarray(det[:, 0, 2], jnp.float32)))
+        confident, hit = [], []
+        for w in range(v):
+            g = [
+                np.exp(-np.sum((uv[w] - d[:2]) ** 2) / (2 * std[w] ** 2)) if d[2] > 0 else 0.0
+                for d in det[w]
+            ]
+            if det[w, 0, 2] >= min_conf:
+                confident.append(w)
+                hit.append((1 - swap) * g[0] + swap * g[1] > floor)
+        want = bool(confident) and not any(hit)
+        assert got == want, (uv, det, std)
+        seen.add(want)
+    assert seen == {True, False}
 
 
 def test_a_swapped_detection_still_explains_the_true_arm_better_than_nothing():

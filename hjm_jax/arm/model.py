@@ -29,6 +29,7 @@ from hjm_jax.arm.scene import Scene, scoring
 from hjm_jax.arm.terms import (
     Evidence,
     fold,
+    keypoint_misses,
     keypoint_std_px,
     pick_person,
     reduce_views,
@@ -519,11 +520,17 @@ class ArmModel:
         keypoints = evidence.keypoints
         if keypoints is None or not any(t.kind == "density" for t in self._terms(which)):
             return scored
-        # A joint its keypoints see is not lost, whatever the images say: its likelihood is
-        # trusted (`filters.base.trusted_weights`) and the proposal keeps its spread.
-        seen = jnp.any(keypoints[:, 0, arm_joint, 2] > 0)
-        floor = jnp.where(seen, self.lost_similarity, -jnp.inf)
-        return scored._replace(similarity=jnp.maximum(scored.similarity, floor))
+        # A joint its keypoints see is not lost for what the images say: its likelihood is
+        # trusted (`filters.base.trusted_weights`) and the proposal keeps its spread. It is
+        # lost where the particle misses every confident detection of it (a similarity below
+        # the threshold): the track has left them, and its search widens until it finds them.
+        confidence = keypoints[:, 0, arm_joint, 2]
+        floor = jnp.where(jnp.any(confidence > 0), self.lost_similarity, -jnp.inf)
+        similarity = jnp.maximum(scored.similarity, floor)
+        (row,) = [n for n, i in enumerate(which) if self.table.terms[i].kind == "density"]
+        missed = keypoint_misses(self.settings.likelihood, scores[:, row], confidence)
+        below = jnp.minimum(scored.similarity, self.lost_similarity - 1.0)
+        return scored._replace(similarity=jnp.where(missed, below, similarity))
 
     def soft_log_likelihood(self, ctx: JointContext, weights, evidence: Evidence | None = None):
         """Joint j's factor as a differentiable function of its position: soft histograms,

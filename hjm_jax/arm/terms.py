@@ -230,6 +230,22 @@ def keypoint_density(
     return own[:, 2] * (jnp.log(dens + floor) - jnp.log(1.0 - swap + floor))
 
 
+def keypoint_misses(
+    likelihood: Likelihood,
+    density: Float[Array, "... views"],
+    confidence: Float[Array, " views"],
+) -> Bool[Array, "..."]:
+    """Whether a joint's projection misses its detections: some view has one of at least
+    `keypoint_lost_confidence` and in none of those views does `keypoint_density` (its
+    `density`) rise above the outlier floor (g(own) and g(other) both fallen to it: about
+    3 stds from either at the default floor)."""
+    swap, floor = likelihood.keypoint_swap, likelihood.keypoint_outlier
+    level = jnp.log(2.0 * floor) - jnp.log(1.0 - swap + floor)  # dens = floor, per confidence
+    confident = confidence >= likelihood.keypoint_lost_confidence
+    hit = confident & (density > confidence * level)
+    return jnp.any(confident) & ~jnp.any(hit, axis=-1)
+
+
 def keypoint_std_px(likelihood: Likelihood, cameras: Camera, geometry: Geometry, joint):
     """(V,) the keypoint detector's std in each view's pixels for an arm joint:
     `keypoint_std` mm at the joint's frame-0 depth, at least 1 px."""

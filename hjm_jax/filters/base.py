@@ -205,12 +205,20 @@ class Filter(NamedTuple):
     step: Callable[[PRNGKeyArray, FilterState, Any], tuple[FilterState, StepInfo]]
 
 
-def best_of(scored: Scored, lost_similarity) -> tuple[Array, Array, Array]:
-    """(safe log-likelihoods, the best particle's (log-likelihood, similarity), lost flag)."""
+def best_of(scored: Scored) -> tuple[Array, tuple[Array, Array]]:
+    """(safe log-likelihoods, the best particle's (log-likelihood, similarity))."""
     ll = safe_log_likelihood(scored.log_likelihood)
     best = jnp.argmax(ll)
-    similarity = scored.similarity[best]
-    return ll, (ll[best], similarity), similarity < lost_similarity
+    return ll, (ll[best], scored.similarity[best])
+
+
+def lost_at(
+    scored: Scored, log_weights: Float[Array, " particles"], lost_similarity
+) -> Bool[Array, ""]:
+    """Whether a joint is lost: the similarity of the particle its weights prefer (the
+    likelihood with a proposal's correction: a particle drawn where the motion model does
+    not reach counts for little) is below `lost_similarity`."""
+    return scored.similarity[jnp.argmax(log_weights)] < lost_similarity
 
 
 def safe_log_likelihood(ll: Float[Array, " particles"]) -> Float[Array, " particles"]:

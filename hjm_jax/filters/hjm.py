@@ -19,6 +19,7 @@ from hjm_jax.filters.base import (
     StepInfo,
     best_of,
     initial_state,
+    lost_at,
     resample_particles,
     reweight,
     tempering_exponent,
@@ -123,8 +124,9 @@ def make_hjm_filter(
             x, base, scored, correction = _anneal(
                 ctx, x, base, correction, state.spread[j], layer_keys
             )
-        ll, (top_ll, top_sim), lost_j = best_of(scored, model.lost_similarity)
+        ll, (top_ll, top_sim) = best_of(scored)
         logw, log_ev, ess_j = reweight(base, ll + correction)
+        lost_j = lost_at(scored, logw, model.lost_similarity)
         logw = trusted_weights(lost_j, base, logw)
         est, moved = model.refine(ctx, model.estimate(ctx, logw, x))
         prior = model.prior(ctx, state.spread[j]) if keep_clouds else None

@@ -18,6 +18,7 @@ from hjm_jax.filters.base import (
     StepInfo,
     best_of,
     initial_state,
+    lost_at,
     resample_particles,
     reweight,
     trusted_weights,
@@ -63,9 +64,10 @@ def make_naive_filter(
             joints.append(model.perturb(propose_keys[j], ctx, x, state.spread[j]))
         x = jnp.stack(joints, axis=1)
         scored = model.score_chain(x, state.model_state, obs)
-        ll, (top_ll, top_sim), lost_all = best_of(scored, model.lost_similarity)
+        ll, (top_ll, top_sim) = best_of(scored)
         logw, log_ev, ess = reweight(base, ll)
         # One particle set: the whole arm is lost or found together.
+        lost_all = lost_at(scored, logw, model.lost_similarity)
         logw = trusted_weights(lost_all, base, logw)
         lost = jnp.full((num_joints,), lost_all)
         current, refined = state.estimates, []

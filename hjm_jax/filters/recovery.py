@@ -10,10 +10,11 @@ from typing import NamedTuple
 
 
 class Recovery(NamedTuple):
-    """Track-loss recovery: a joint is lost when its best particle's similarity is below
-    `lost_similarity` (traced); a lost joint keeps its prediction, and after `after` lost
-    frames in a row its proposal noise grows by `growth` per frame, up to `max_spread` times
-    normal; once found again it shrinks by `decay` per frame back to normal."""
+    """Track-loss recovery: a joint is lost when the similarity of the particle its weights
+    prefer is below `lost_similarity` (traced); a lost joint keeps its prediction, and after
+    `after` lost frames in a row its proposal noise grows by `growth` per frame, up to
+    `max_spread` times normal; once found again it shrinks by `decay` per frame back to
+    normal."""
 
     after: int = 3
     growth: float = 1.5
