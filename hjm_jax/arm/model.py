@@ -527,9 +527,15 @@ class ArmModel:
         confidence = keypoints[:, 0, arm_joint, 2]
         floor = jnp.where(jnp.any(confidence > 0), self.lost_similarity, -jnp.inf)
         similarity = jnp.maximum(scored.similarity, floor)
-        (row,) = [n for n, i in enumerate(which) if self.table.terms[i].kind == "density"]
-        missed = keypoint_misses(self.settings.likelihood, scores[:, row], confidence)
-        below = jnp.minimum(scored.similarity, self.lost_similarity - 1.0)
+        lk, terms = self.settings.likelihood, self._terms(which)
+        misses = [
+            keypoint_misses(lk, scores[:, n], keypoints[:, 0, t.joints[0], 2])
+            for n, t in enumerate(terms)
+            if t.kind == "density"
+        ]
+        missed = jnp.all(jnp.stack(misses), axis=0)
+        # Just below the threshold: flagged lost, the diagnostic still a similarity.
+        below = jnp.minimum(scored.similarity, jnp.nextafter(self.lost_similarity, -jnp.inf))
         return scored._replace(similarity=jnp.where(missed, below, similarity))
 
     def soft_log_likelihood(self, ctx: JointContext, weights, evidence: Evidence | None = None):
