@@ -502,7 +502,7 @@ class ArmModel:
 
     def _score_at(self, j: int, ctx: JointContext, x, evidence: Evidence) -> Scored:
         arm_joint, which, reach = self._factor(j)
-        current, state = ctx.current, ctx.model_state
+        current, state, terms = ctx.current, ctx.model_state, self._terms(which)
 
         def per_view(point):
             pose = self._pose_for(arm_joint, point, current, state, reach)
@@ -511,14 +511,15 @@ class ArmModel:
         scores = jax.vmap(per_view)(x)
         centre = self._pose_for(arm_joint, jnp.mean(x, axis=0), current, state, reach)
         weights = self.view_weights(which, centre, state)
-        scored = self._fold(which, reduce_views(self._terms(which), scores, weights), weights)
+        scored = self._fold(which, reduce_views(terms, scores, weights), weights)
         anchor = getattr(ctx.obs, "anchor", None)
         if arm_joint == 0 and anchor is not None:  # held near its place on the torso
             shrug = self.settings.torso.shrug_std
             d2 = jnp.sum((x - anchor[1]) ** 2, -1)
             scored = scored._replace(log_likelihood=scored.log_likelihood - 0.5 * d2 / shrug**2)
         keypoints = evidence.keypoints
-        if keypoints is None or not any(t.kind == "density" for t in self._terms(which)):
+        density = [(n, t) for n, t in enumerate(terms) if t.kind == "density"]
+        if keypoints is None or not density:
             return scored
         # A joint its keypoints see is not lost for what the images say: its likelihood is
         # trusted (`filters.base.trusted_weights`) and the proposal keeps its spread. It is
@@ -527,11 +528,9 @@ class ArmModel:
         confidence = keypoints[:, 0, arm_joint, 2]
         floor = jnp.where(jnp.any(confidence > 0), self.lost_similarity, -jnp.inf)
         similarity = jnp.maximum(scored.similarity, floor)
-        lk, terms = self.settings.likelihood, self._terms(which)
+        lk = self.settings.likelihood
         misses = [
-            keypoint_misses(lk, scores[:, n], keypoints[:, 0, t.joints[0], 2])
-            for n, t in enumerate(terms)
-            if t.kind == "density"
+            keypoint_misses(lk, scores[:, n], keypoints[:, 0, t.joints[0], 2]) for n, t in density
         ]
         missed = jnp.all(jnp.stack(misses), axis=0)
         # Just below the threshold: flagged lost, the diagnostic still a similarity.

@@ -253,9 +253,9 @@ def drive(
         est, info = got
         estimates.append(est)
         infos.append(info)
-        if smooth and backward is None:  # one frame of one arm: (entries, chunk[, arms], ...)
+        if smooth and backward is None:  # one frame of one arm of (entries, chunk, ...)
             frame = jax.tree.map(
-                lambda a: jax.ShapeDtypeStruct(a.shape[2 + (static.arms > 1) :], a.dtype),
+                lambda a: jax.ShapeDtypeStruct(_one_arm(a.shape, static, 2), a.dtype),
                 info.cloud,
             )
             backward = _compiler.submit(
@@ -364,6 +364,12 @@ def background_plates(seq: Sequence, options: RunOptions):
     return plates.pack(found.images), found.ok
 
 
+def _one_arm(shape: tuple[int, ...], static: programs.Static, lead: int) -> tuple[int, ...]:
+    """A cloud array's shape for one arm of one frame: what follows its `lead` leading axes
+    and, with two arms, the arms axis after them."""
+    return shape[lead + (static.arms > 1) :]
+
+
 def _smooth(seq, b, estimates, infos, scene, static, options: RunOptions):
     """Entry b's backward pass over the forward pass's particles (frames 1 on): smoothed
     estimates (T - 1, arms, K, 3) and effective sample sizes (T - 1, arms, K)."""
@@ -373,7 +379,7 @@ def _smooth(seq, b, estimates, infos, scene, static, options: RunOptions):
         lambda *a: np.concatenate([x[b] for x in a])[:n], *[i.cloud for i in infos]
     )
     clouds = jax.tree.map(
-        lambda a: a.reshape(n, static.arms, *a.shape[1 + (static.arms > 1) :]), clouds
+        lambda a: a.reshape(n, static.arms, *_one_arm(a.shape, static, 1)), clouds
     )
     centres, radii = jax.device_get(programs.anchors_jit(scene, static=static))
     centres = np.reshape(centres, (static.arms, -1, 3))
