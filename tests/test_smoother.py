@@ -25,6 +25,7 @@ from hjm_jax.filters.smoother import (
     smooth_track,
     transition_log_density,
 )
+from hjm_jax.tracking import programs
 
 
 class SmoothedToy(ChainToy):
@@ -186,15 +187,17 @@ def test_chunks_change_nothing(chunk):
     np.testing.assert_allclose(want[0][-1], est[-1], atol=1e-3)  # the last frame is its own
 
 
-def test_the_backward_pass_compiled_ahead_compiles_nothing_more():
+@pytest.mark.parametrize("last_options", [(), programs.once_options()], ids=["xla", "once"])
+def test_the_backward_pass_compiled_ahead_compiles_nothing_more(last_options):
     """`compile_ahead` with one frame's shapes compiles the programs `smooth_track` then
-    runs: its own calls lower and compile nothing (chunks of 5: shapes no other test
-    uses), and the answer is the one without it."""
+    runs, the last frame's at its own options too: its own calls lower and compile nothing
+    (chunks of 5 and 6: shapes no other test uses), and the answer is the one without it."""
     model = SmoothedToy()
     _, ys = simulate_chain(0)
     est, clouds = forward(model, 64, ys, jax.random.PRNGKey(0))
     frame = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), clouds)
-    kw = dict(parents=model.parents, point=weighted_mean, chunk=5)
+    chunk = 5 if not last_options else 6
+    kw = dict(parents=model.parents, point=weighted_mean, chunk=chunk, last_options=last_options)
     with program_events() as ahead:
         compile_ahead(frame, **kw)
     assert ahead["compile"]["jit(backward_chunk)"] == 1, ahead
@@ -203,7 +206,7 @@ def test_the_backward_pass_compiled_ahead_compiles_nothing_more():
     with program_events() as events:
         got = smooth_track(clouds, est, **anchors, **kw)
     assert not +events["lower"] and not +events["compile"], events
-    want = smooth_track(clouds, est, **anchors, **{**kw, "chunk": T})
+    want = smooth_track(clouds, est, **anchors, **{**kw, "chunk": T, "last_options": ()})
     for a, b in zip(want, got, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -169,11 +169,16 @@ def summary(now: Later, origins, parents, centres, radii, point):
 
 
 @functools.cache
-def programs(parents: tuple[int, ...], point: Callable[[Array, Array], Array]):
-    """The jitted (last frame, chunk) programs for a chain and a point estimator."""
+def programs(
+    parents: tuple[int, ...],
+    point: Callable[[Array, Array], Array],
+    last_options: tuple[tuple[str, Any], ...] = (),
+):
+    """The jitted (last frame, chunk) programs for a chain and a point estimator, the last
+    frame's compiled with XLA's `last_options` (it runs once a sequence)."""
     static = dict(parents=parents, point=point)
     return (
-        jax.jit(functools.partial(last_frame, **static)),
+        jax.jit(functools.partial(last_frame, **static), compiler_options=dict(last_options)),
         jax.jit(functools.partial(backward_chunk, **static)),
     )
 
@@ -184,11 +189,12 @@ def compile_ahead(
     parents: tuple[int, ...],
     point: Callable[[Array, Array], Array],
     chunk: int = 64,
+    last_options: tuple[tuple[str, Any], ...] = (),
 ) -> None:
     """Compile `smooth_track`'s two programs for clouds each of whose frames has the shapes
     of `frame` (a Cloud of `jax.ShapeDtypeStruct`s, one frame), so that its calls find them
     compiled: what a host thread may do while the forward pass runs (XLA releases the GIL)."""
-    start, run = programs(tuple(parents), point)
+    start, run = programs(tuple(parents), point, last_options)
     joints, dim = frame.particles.shape[0], frame.particles.shape[-1]
     f32 = jnp.float32
     points = jax.ShapeDtypeStruct((joints, dim), f32)
@@ -211,17 +217,19 @@ def smooth_track(
     radii,
     point: Callable[[Array, Array], Array],
     chunk: int = 64,
+    last_options: tuple[tuple[str, Any], ...] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
     """The backward pass over a whole forward track held on the host: `clouds` (T, ...) and
     `estimates` (T, K, D) frame by frame, the chain's `centres` and `radii`
     (`ChainModel.anchors`), and a point estimator `point(log_weights, particles)` (a
-    module-level function: the programs are compiled once per chain and estimator).
+    module-level function: the programs are compiled once per chain and estimator), and
+    the last frame's program's XLA options (`programs`).
 
     Returns smoothed estimates (T, K, D) and effective sample sizes (T, K); the last
     frame's are the filter's own. Chunks of `chunk` frames go to the device one at a time,
     last first.
     """
-    start, run = programs(tuple(parents), point)
+    start, run = programs(tuple(parents), point, last_options)
     centres = jnp.asarray(centres, jnp.float32)
     radii = jnp.asarray(radii, jnp.float32)
     num = estimates.shape[0]

@@ -277,7 +277,8 @@ COMPILER_OPTIONS = {
 # The start program runs once a sequence: compiled without LLVM's optimisations it takes
 # about 0.2 s less (0.35 s instead of 0.56 alone, and it compiles beside the chunk program's
 # tracing on the first call), and runs in 1.4 ms instead of 0.7
-# (docs/records/2026-12-20-where-compilation-goes.md).
+# (docs/records/2026-12-20-where-compilation-goes.md). So does the backward pass's last
+# frame (`once_options`).
 START_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
@@ -293,6 +294,12 @@ def compiler_options(fast_frames: bool = False, start: bool = False) -> dict[str
     if _known_options(tuple({**COMPILER_OPTIONS, **START_OPTIONS}.items())):
         return wanted
     return {name: value for name, value in wanted.items() if _known_options(((name, value),))}
+
+
+def once_options() -> tuple[tuple[str, Any], ...]:
+    """The compiler options of a program that runs once a sequence (the start program's,
+    also the backward pass's last frame), as hashable items."""
+    return tuple(compiler_options(start=True).items())
 
 
 @functools.cache

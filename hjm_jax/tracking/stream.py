@@ -264,6 +264,7 @@ def drive(
                 parents=options.chain.parents,
                 point=programs.point_estimator(static.settings),
                 chunk=options.chunk_size,
+                last_options=programs.once_options(),
             )
         if progress:
             progress(n)
@@ -394,6 +395,7 @@ def _smooth(seq, b, estimates, infos, scene, static, options: RunOptions):
             radii=radii[arm],
             point=point,
             chunk=options.chunk_size,
+            last_options=programs.once_options(),
         )
         for arm in range(static.arms)
     ]
