@@ -395,6 +395,11 @@ class Likelihood(NamedTuple):
             than about sqrt(-2 log(outlier)) stds is an outlier, whatever its distance.
         keypoint_swap: the prior probability that a detection of the other arm is this one
             (detectors swap left and right): the nearer of the two explains a hypothesis.
+        keypoint_untangle: with three views or more, each frame's views whose detections
+            have the arms swapped, a minority, are relabelled first: those the others'
+            triangulated arms explain better swapped (`terms.untangle_swaps`), so that a
+            hypothesis cannot take this arm from one view and the other from another
+            (docs/records/2026-12-25-swaps-untangled-across-views.md).
         keypoint_lost_confidence: a joint its detections see is lost (`Recovery`) where the
             particle the weights prefer misses every detection of at least this confidence,
             beyond the distance where their density meets the outlier floor (about 3 stds):
@@ -414,6 +419,7 @@ class Likelihood(NamedTuple):
     keypoint_std: float = 60.0
     keypoint_outlier: float = 0.01
     keypoint_swap: float = 0.1
+    keypoint_untangle: bool = True
     keypoint_lost_confidence: float = 0.5
     plate_contrast: float = 0.1
 

@@ -3,6 +3,7 @@ draws from detections, the simulated detector, and tracks that swaps, misses and
 person do not pull."""
 
 import dataclasses
+import itertools
 import json
 import subprocess
 import sys
@@ -601,3 +602,106 @@ def test_init_from_keypoints_of_both_arms(tmp_path):
         near = np.all(np.linalg.norm(pose - true, axis=-1) < 110.0)
         good += bool(near and np.all(np.abs(bones - true_bones) < 95.0))
     assert good >= 3, good
+
+
+def ring_cameras(n: int):
+    """`n` cameras on a ring 4 m about the origin at shoulder height, looking at the body,
+    with skew and distortion, 640 x 480."""
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n + 0.3
+        eye = np.array([4000 * np.cos(a), 4000 * np.sin(a), 1400.0])
+        forward = np.array([0.0, 0.0, 1200.0]) - eye
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        R = np.stack([right, down, forward])
+        K = [[700.0 + 10 * i, 0.5, 320], [0, 705, 240], [0, 0, 1]]
+        d = {"width": 640, "height": 480, "K": K, "dist": [0.05, -0.02, 0.001, 0.0, 0.0]}
+        cams.append(camera_from_dict({**d, "R": R.tolist(), "t": (-R @ eye).tolist()}))
+    return cams
+
+
+def _untangle_reference(cams, det, std, lk):
+    """`untangle_swaps`'s choice by brute force in float64: every minority of views
+    relabelled, each arm's joint triangulated by `geometry.triangulate` (DLT refined on the
+    pixel error), the robust misfit of every detection plus each swapped view's prior.
+    Returns (the chosen views' mask, the margin in nats to the next choice)."""
+    from hjm_jax.data.geometry import reproject, triangulate
+
+    num_views = len(cams)
+    totals = {}
+    for choice in itertools.product((0, 1), repeat=num_views):
+        if 2 * sum(choice) >= num_views:
+            continue
+        total = sum(choice) * np.log((1 - lk.keypoint_swap) / lk.keypoint_swap)
+        for arm in (0, 1):
+            for j in range(3):
+                slots = [c ^ arm for c in choice]
+                seen = [v for v in range(num_views) if det[v, slots[v], j, 2] > 0]
+                if len(seen) < 2:
+                    continue
+                x = triangulate([cams[v] for v in seen], [det[v, slots[v], j, :2] for v in seen])
+                for v in seen:
+                    d2 = np.sum((reproject(cams[v], x) - det[v, slots[v], j, :2]) ** 2)
+                    fit = np.exp(-0.5 * d2 / std[v, j] ** 2) + lk.keypoint_outlier
+                    total += det[v, slots[v], j, 2] * (np.log1p(lk.keypoint_outlier) - np.log(fit))
+        totals[choice] = total
+    ranked = sorted(totals, key=totals.get)
+    return np.array(ranked[0], bool), totals[ranked[1]] - totals[ranked[0]]
+
+
+def test_swaps_untangled_across_views_match_a_brute_force_reference():
+    """`untangle_swaps` on 3 and 4 views of both arms (detections 3 px off, a tenth missed,
+    a random minority of views swapped, now and then a gross outlier), 40 cases each: its
+    choice is the float64 brute-force reference's wherever that one's margin exceeds 1 nat,
+    in at least 60 such cases (measured: all 72 of them), and the true swaps are found in at
+    least 70 of 80 (measured: 76; the rest hidden by misses and outliers). With one and two
+    views the detections come back as given."""
+    from hjm_jax.arm.regions import Geometry
+    from hjm_jax.arm.terms import keypoint_std_px, untangle_swaps
+
+    lk = hjm.Settings().likelihood
+    rng = np.random.default_rng(7)
+    untangle = jax.jit(untangle_swaps, static_argnums=0)
+    agree = decisive = found = 0
+    for views in (3, 4):
+        cams = ring_cameras(views)
+        stacked = stack(cams)
+        for _ in range(40):
+            right = np.array([[-180.0, 0, 1400], [-200, 30, 1110], [-150, -150, 900]])
+            right = right + rng.normal(0, 80, (3, 3))
+            left = right * [-1, 1, 1] + rng.normal(0, 80, (3, 3))
+            det = np.zeros((views, 2, 3, 3))
+            for v, cam in enumerate(cams):
+                for arm, pose in enumerate((right, left)):
+                    uv, _ = project_points(cam, pose)
+                    det[v, arm, :, :2] = uv + rng.normal(0, 3.0, (3, 2))
+                    det[v, arm, :, 2] = rng.uniform(0.5, 1.0, 3)
+            det[..., 2] *= rng.uniform(size=det.shape[:-1]) > 0.1
+            outlier = rng.uniform(size=det.shape[:-1]) < 0.02
+            det[..., :2] += outlier[..., None] * rng.normal(0, 80, det.shape[:-1] + (2,))
+            swapped = np.zeros(views, bool)
+            if rng.uniform() < 0.7:
+                swapped[rng.integers(views)] = True
+            det[swapped] = det[swapped][:, ::-1]
+            depths = np.stack([(c.R @ right.T + c.t[:, None])[2] for c in cams])
+            geometry = Geometry(jnp.zeros((views, 2)), jnp.asarray(depths, jnp.float32))
+            std = np.stack(
+                [np.asarray(keypoint_std_px(lk, stacked, geometry, j)) for j in range(3)], 1
+            )
+            got = np.asarray(untangle(lk, stacked, geometry, jnp.asarray(det, jnp.float32)))
+            chose = ~np.all(np.isclose(got, det, atol=1e-3), axis=(1, 2, 3))
+            want, margin = _untangle_reference(cams, det, std, lk)
+            if margin > 1.0:
+                decisive += 1
+                agree += np.array_equal(chose, want)
+            found += np.array_equal(chose, swapped)
+    assert agree == decisive and decisive >= 60, (agree, decisive)
+    assert found >= 70, found
+    for views in (1, 2):
+        cams = stack(ring_cameras(views))
+        det = jnp.asarray(rng.uniform(1, 400, (views, 2, 3, 3)), jnp.float32)
+        geometry = Geometry(jnp.zeros((views, 2)), jnp.full((views, 3), 4000.0))
+        np.testing.assert_array_equal(untangle_swaps(lk, cams, geometry, det), det)

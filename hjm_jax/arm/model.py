@@ -34,6 +34,7 @@ from hjm_jax.arm.terms import (
     pick_person,
     reduce_views,
     template_kernel,
+    untangle_swaps,
     view_scores,
 )
 from hjm_jax.arm.views import share_views, view_visibility
@@ -359,8 +360,7 @@ class ArmModel:
         detection and the other arm's, the one nearer the prediction is drawn from: through
         a left/right swap the draws stay on this arm."""
         scene, arm_joint = self.scene, self._arm_joint(ctx.j)
-        previous = self._arm_pose(ctx.model_state.velocity.previous)
-        detections = pick_person(scene.cameras, previous, ctx.obs.keypoints)  # (V, 2, 3, 3)
+        detections = self._detections(ctx.obs.keypoints, ctx.model_state)  # (V, 2, 3, 3)
         own = detections[:, 0, arm_joint]  # (V, 3)
         v = jnp.argmax(own[:, 2])
         camera = jax.tree.map(lambda a: a[v], scene.cameras)
@@ -416,9 +416,7 @@ class ArmModel:
         scene, obs = self.scene, as_observation(obs)
         keypoints = None
         if obs.keypoints is not None:
-            # The person nearest the previous frame's estimate, in each view.
-            previous = self._arm_pose(state.velocity.previous)
-            keypoints = pick_person(scene.cameras, previous, obs.keypoints)
+            keypoints = self._detections(obs.keypoints, state)
         return Evidence(
             obs.frames,
             scene.cameras,
@@ -429,6 +427,25 @@ class ArmModel:
             scene.plates,
             scene.plate_ok,
         )
+
+    def observe(self, state: ArmState, obs):
+        """The frame with its detections read once for every joint (`_detections`)."""
+        if not isinstance(obs, Observation) or obs.keypoints is None:
+            return obs
+        return obs._replace(keypoints=self._detections(obs.keypoints, state))
+
+    def _detections(self, keypoints, state: ArmState):
+        """In each view, the person nearest the previous frame's estimate (`pick_person`),
+        their arms relabelled where the views agree on a swap (`untangle_swaps`): (V, 2, 3,
+        3) from a frame's (V, people, 2, 3, 3); as they are once `observe`d."""
+        if keypoints.ndim == 4:
+            return keypoints
+        scene = self.scene
+        previous = self._arm_pose(state.velocity.previous)
+        picked = pick_person(scene.cameras, previous, keypoints)
+        if not self.settings.likelihood.keypoint_untangle:
+            return picked
+        return untangle_swaps(self.settings.likelihood, scene.cameras, scene.geometry, picked)
 
     def _terms(self, which) -> tuple:
         return tuple(self.table.terms[i] for i in which)

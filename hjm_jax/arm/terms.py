@@ -13,6 +13,7 @@ Written for one hypothesis (one arm pose); the model `vmap`s it over particles.
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt32
 
-from hjm_jax.arm import appearance
+from hjm_jax.arm import appearance, seeding
+from hjm_jax.arm.projection import project
 from hjm_jax.arm.regions import (
     Geometry,
     edge_pairs,
@@ -282,6 +284,59 @@ def pick_person(
     mean = jnp.where(count > 0, mean, jnp.inf)  # (V, P, 2)
     best = jnp.argmin(jnp.min(mean, -1), axis=-1)  # (V,)
     return jnp.take_along_axis(keypoints, best[:, None, None, None, None], axis=1)[:, 0]
+
+
+def untangle_swaps(
+    likelihood: Likelihood,
+    cameras: Camera,
+    geometry: Geometry,
+    keypoints: Float[Array, "views 2 3 3"],
+) -> Float[Array, "views 2 3 3"]:
+    """With three views or more, the views' arms relabelled where a minority of them has
+    the detector's left and right swapped: of every such choice of views (none included),
+    the one whose arms, triangulated from each view's detections so labelled, explain them
+    best, each swapped view costing its prior (`keypoint_swap`). A view's swap is then read
+    off the others, not off the track, which may itself sit where two views' detections of
+    different arms meet. Fewer views, or a swap prior of 0: the detections as they are."""
+    num_views = keypoints.shape[0]
+    choices = [c for c in itertools.product((0, 1), repeat=num_views) if 2 * sum(c) < num_views]
+    if len(choices) < 2 or likelihood.keypoint_swap <= 0:
+        return keypoints
+    # Every (choice, arm, joint) at once: each view's slot, (C, 2, 3, V).
+    c = np.asarray(choices)  # (C, V)
+    shape = (len(choices), 2, 3, num_views)
+    slots = np.broadcast_to(c[:, None, None, :] ^ np.arange(2)[None, :, None, None], shape)
+    joint = np.broadcast_to(np.arange(3)[None, None, :, None], shape)
+    view = np.broadcast_to(np.arange(num_views), shape)
+    det = keypoints[view, slots, joint]  # (C, 2, 3, V, 3)
+    origins, directions = jax.vmap(jax.vmap(jax.vmap(seeding.pixel_ray, (None, 0)), (None, 0)))(
+        cameras, keypoints[..., :2]
+    )  # (V, 2, 3, 3) each: per view, arm and joint
+    o, d = origins[view, slots, joint], directions[view, slots, joint]  # (C, 2, 3, V, 3)
+    w = det[..., 2]
+    across = jnp.eye(3) - d[..., :, None] * d[..., None, :]  # off each ray
+    a = jnp.einsum("...v,...vij->...ij", w, across) + 1e-6 * jnp.eye(3)
+    b = jnp.einsum("...v,...vij,...vj->...i", w, across, o)
+    point = _solve3(a, b)  # (C, 2, 3, 3): each arm's joints, triangulated
+    uv, _ = jax.vmap(jax.vmap(project, (0, None)), (None, 0))(cameras, point.reshape(-1, 3))
+    uv = uv.reshape(det.shape[:-1] + (2,))
+    std = jnp.stack([keypoint_std_px(likelihood, cameras, geometry, j) for j in range(3)], 1)
+    d2 = jnp.sum((uv - det[..., :2]) ** 2, -1) / jnp.swapaxes(std, 0, 1)[None, None] ** 2
+    floor, swap = likelihood.keypoint_outlier, likelihood.keypoint_swap
+    cost = w * (jnp.log1p(floor) - jnp.log(jnp.exp(-0.5 * d2) + floor))
+    seen = jnp.sum(w > 0, -1, keepdims=True) >= 2  # a joint seen by one view fits anywhere
+    misfit = jnp.sum(jnp.where(seen, cost, 0.0), axis=(1, 2, 3))  # (C,)
+    prior = c.sum(1) * float(np.log((1.0 - swap) / swap))
+    swapped = jnp.asarray(c.astype(bool))[jnp.argmin(misfit + prior)]  # (V,)
+    return jnp.where(swapped[:, None, None, None], jnp.flip(keypoints, axis=1), keypoints)
+
+
+def _solve3(a: Float[Array, "... 3 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """x with a x = b for batches of 3 x 3 systems, by the adjugate (no LAPACK call)."""
+    r0, r1, r2 = a[..., 0, :], a[..., 1, :], a[..., 2, :]
+    adj = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], -1)
+    det = jnp.sum(r0 * jnp.cross(r1, r2), -1)
+    return jnp.einsum("...ij,...j->...i", adj, b) / det[..., None]
 
 
 class Scoring(NamedTuple):

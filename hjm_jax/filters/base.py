@@ -102,6 +102,11 @@ class ChainModel(Protocol):
         """The carried state after a frame, from its estimates (K, D), lost flags (K,) and
         the frame itself."""
 
+    # Optional (`observed`): a model without it reads the frame as it is given.
+    def observe(self, model_state: Any, obs: Any) -> Any:
+        """The frame as the kernels read it, prepared once a frame from the carried state
+        before any joint's (the arm model picks each view's person among its detections)."""
+
     def predict(self, ctx: JointContext, x) -> Float[Array, "particles dim"]:
         """Deterministic part of joint j's proposal: where each particle is expected to be."""
 
@@ -140,6 +145,12 @@ class ChainModel(Protocol):
         """(centres, radii): a chain root's coordinates are its position less its centre;
         a joint of radius r > 0 lies on the sphere of radius r about its parent (a root:
         about its centre), and its smoothed estimate is put back onto it."""
+
+
+def observed(model: ChainModel, model_state: Any, obs: Any) -> Any:
+    """`model.observe(model_state, obs)`, or `obs` for a model without it."""
+    observe = getattr(model, "observe", None)
+    return obs if observe is None else observe(model_state, obs)
 
 
 class FilterState(NamedTuple):

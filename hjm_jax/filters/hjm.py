@@ -20,6 +20,7 @@ from hjm_jax.filters.base import (
     best_of,
     initial_state,
     lost_at,
+    observed,
     resample_particles,
     reweight,
     tempering_exponent,
@@ -134,6 +135,7 @@ def make_hjm_filter(
 
     def step(key, state, obs):
         keys = jax.random.split(key, num_joints)
+        obs = observed(model, state.model_state, obs)
 
         # The joints top-down in a loop: `current` holds this frame's estimates above joint j,
         # the previous frame's from j on.

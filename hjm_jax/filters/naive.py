@@ -19,6 +19,7 @@ from hjm_jax.filters.base import (
     best_of,
     initial_state,
     lost_at,
+    observed,
     resample_particles,
     reweight,
     trusted_weights,
@@ -48,6 +49,7 @@ def make_naive_filter(
 
     def step(key, state, obs):
         resample_key, *propose_keys = jax.random.split(key, num_joints + 1)
+        obs = observed(model, state.model_state, obs)
         prev, base = resample_particles(
             resample_key,
             state.particles,
