@@ -214,6 +214,9 @@ class Dynamics(NamedTuple):
 
     Attributes:
         step_variance: eq. (8)'s Sigma, the diagonal of the step's covariance, mm^2 per frame.
+        keypoint_step_variance: Sigma instead where keypoints are scored in several views:
+            the detections hold the arm while a wider step keeps up with a fast limb (one
+            view keeps `step_variance`: docs/records/2026-12-25-keypoint-step-variance.md).
         velocity: "ar2" (least squares, eqs. 11-12), "constant" or "none".
         ar_history: frames of relative-velocity history the AR(2) fit uses.
         ar_ridge: ridge towards constant velocity, relative to the data's scale.
@@ -225,6 +228,7 @@ class Dynamics(NamedTuple):
     """
 
     step_variance: tuple[float, float, float] = (40.0, 40.0, 40.0)
+    keypoint_step_variance: tuple[float, float, float] = (160.0, 160.0, 160.0)
     velocity: str = "ar2"
     ar_history: int = 32
     ar_ridge: float = 0.1
@@ -745,8 +749,9 @@ class Settings(_Components):
             )
         if e.steps < 0:
             raise InputError("settings.estimator.steps: must be at least 0")
-        if len(d.step_variance) != 3 or min(d.step_variance) <= 0:
-            raise InputError("settings.dynamics.step_variance: must hold three positive variances")
+        for name in ("step_variance", "keypoint_step_variance"):
+            if len(getattr(d, name)) != 3 or min(getattr(d, name)) <= 0:
+                raise InputError(f"settings.dynamics.{name}: must hold three positive variances")
         whole = [
             ("regions", "samples_along"),
             ("regions", "samples_across"),
@@ -773,7 +778,10 @@ class Settings(_Components):
             if regions.get(t.reference) in PRIOR_REGIONS + KEYPOINT_REGIONS:
                 raise InputError(f"{where} scores no image region (a prior or a keypoint)")
         return self._replace(
-            dynamics=d._replace(step_variance=tuple(float(v) for v in d.step_variance)),
+            dynamics=d._replace(
+                step_variance=tuple(float(v) for v in d.step_variance),
+                keypoint_step_variance=tuple(float(v) for v in d.keypoint_step_variance),
+            ),
             likelihood=lk._replace(terms=terms),
             recovery=Recovery(*rc),
         )

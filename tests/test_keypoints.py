@@ -491,6 +491,34 @@ def test_a_sequence_with_keypoints_is_smoothed_by_default(detected):
     assert np.abs(default.joints - forward.joints).max() > 0.1
 
 
+def test_the_step_variance_with_keypoints_in_several_views_is_their_own(detected):
+    """Where keypoints are scored in several views the dynamics' step is
+    `keypoint_step_variance`; with one view, or without keypoints, `step_variance`: each
+    track is unchanged by the other field (bit for bit) and changed by its own (N = 30, as
+    above; two views: the one camera twice)."""
+    frames, cam, truth, uv, ouv = detected
+    kp = _keypoints(uv, ouv)
+    one = _with(frames, cam, truth, kp)
+    two = dataclasses.replace(
+        hjm.Sequence.from_arrays([frames, frames], [cam, cam], truth[0], truth),
+        keypoints=[kp, kp],
+    )
+    d = hjm.Settings().dynamics
+
+    def joints(s, **dynamics):
+        settings = hjm.Settings().replace(dynamics=d._replace(**dynamics))
+        return hjm.track(s, particles=30, settings=settings, smooth=False).joints
+
+    for s, own, other in [
+        (two, "keypoint_step_variance", "step_variance"),
+        (one, "step_variance", "keypoint_step_variance"),
+        (two.without_keypoints(), "step_variance", "keypoint_step_variance"),
+    ]:
+        base = joints(s)
+        np.testing.assert_array_equal(joints(s, **{other: (5.0, 5.0, 5.0)}), base)
+        assert np.abs(joints(s, **{own: (5.0, 5.0, 5.0)}) - base).max() > 0.1, own
+
+
 def test_a_first_track_with_keypoints_lowers_each_program_once(detected):
     """As without keypoints (test_tracking): the chunk program compiled ahead takes the
     chunk's keypoints as the track passes them, and the backward pass's programs compiled

@@ -140,6 +140,7 @@ def test_flat_names_in_python_match_the_components():
         ),
         ("[recovery]\nafterr = 3", "recovery.afterr"),
         ("[histogram]\nbins = 0", "settings.histogram.bins"),
+        ("[dynamics]\nkeypoint_step_variance = [1.0, 0.0, 1.0]", "keypoint_step_variance"),
         ('[histogram]\nkind = "fuzzy"', "settings.histogram.kind"),
         ("[search]\nlayers = 2.5", "search.layers must be a whole number"),
         ("bins = 6\n[histogram]\nbins = 5", "histogram.bins is set twice"),

@@ -83,10 +83,12 @@ class ArmModel:
         self.table = self.scoring.table
         # The table scores keypoints (the sequence has them and their terms weigh).
         self.keypoint_terms = self.table.scores_keypoints
-        variances = jnp.asarray(settings.dynamics.step_variance, jnp.float32)
-        self.step_tril = jnp.diag(jnp.sqrt(variances))
         # One view sees little of depth: several settings act differently there.
         self.one_view = scene.references.shape[0] == 1
+        dynamics = settings.dynamics
+        wider = self.keypoint_terms and not self.one_view
+        step = dynamics.keypoint_step_variance if wider else dynamics.step_variance
+        self.step_tril = jnp.diag(jnp.sqrt(jnp.asarray(step, jnp.float32)))
         self.depth_gain = settings.dynamics.depth_velocity_gain if self.one_view else 1.0
         self._tracked = jnp.asarray(chain.tracked, jnp.int32)
 
