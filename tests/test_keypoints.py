@@ -32,6 +32,7 @@ from hjm_jax.errors import InputError
 from hjm_jax.joints import joint_names
 from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import complete_body
+from hjm_jax.scenes.synth import look_at
 
 LK = hjm.Settings().likelihood
 
@@ -639,12 +640,7 @@ def ring_cameras(n: int):
     for i in range(n):
         a = 2 * np.pi * i / n + 0.3
         eye = np.array([4000 * np.cos(a), 4000 * np.sin(a), 1400.0])
-        forward = np.array([0.0, 0.0, 1200.0]) - eye
-        forward /= np.linalg.norm(forward)
-        right = np.cross(forward, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(forward, right)
-        R = np.stack([right, down, forward])
+        R = look_at(eye, np.array([0.0, 0.0, 1200.0]))
         K = [[700.0 + 10 * i, 0.5, 320], [0, 705, 240], [0, 0, 1]]
         d = {"width": 640, "height": 480, "K": K, "dist": [0.05, -0.02, 0.001, 0.0, 0.0]}
         cams.append(camera_from_dict({**d, "R": R.tolist(), "t": (-R @ eye).tolist()}))

@@ -89,7 +89,7 @@ class ArmModel:
         wider = self.keypoint_terms and not self.one_view
         step = dynamics.keypoint_step_variance if wider else dynamics.step_variance
         self.step_tril = jnp.diag(jnp.sqrt(jnp.asarray(step, jnp.float32)))
-        self.depth_gain = settings.dynamics.depth_velocity_gain if self.one_view else 1.0
+        self.depth_gain = dynamics.depth_velocity_gain if self.one_view else 1.0
         self._tracked = jnp.asarray(chain.tracked, jnp.int32)
 
     def _arm_joint(self, j):
