@@ -404,6 +404,10 @@ class Likelihood(NamedTuple):
             triangulated arms explain better swapped (`terms.untangle_swaps`), so that a
             hypothesis cannot take this arm from one view and the other from another
             (docs/records/2026-12-25-swaps-untangled-across-views.md).
+        keypoint_untangle_time: before tracking, each view's runs of frames whose detections
+            have the arms swapped are relabelled, read off the whole recording: where the
+            arms' detections jump to each other's places and back (`data.swaps`), frame 0
+            anchored at the initial pose (docs/records/2026-12-25-swaps-untangled-in-time.md).
         keypoint_lost_confidence: a joint its detections see is lost (`Recovery`) where the
             particle the weights prefer misses every detection of at least this confidence,
             beyond the distance where their density meets the outlier floor (about 3 stds):
@@ -424,6 +428,7 @@ class Likelihood(NamedTuple):
     keypoint_outlier: float = 0.01
     keypoint_swap: float = 0.1
     keypoint_untangle: bool = True
+    keypoint_untangle_time: bool = True
     keypoint_lost_confidence: float = 0.5
     plate_contrast: float = 0.1
 

@@ -434,6 +434,10 @@ def test_swaps_misses_and_a_second_person_do_not_pull_the_track(detected, scenar
     settings = keypoints_alone()
     if scenario == "swapped":
         kp[run, 0, [0, 1]] = kp[run, 0, [1, 0]]
+        # The term's own robustness, as measured: the run is not untangled first.
+        settings = settings.replace(
+            likelihood=settings.likelihood._replace(keypoint_untangle_time=False)
+        )
     elif scenario == "missed":
         kp[run, 0, 0, :, 2] = 0.0
         settings = hjm.Settings()
@@ -454,6 +458,26 @@ def test_swaps_misses_and_a_second_person_do_not_pull_the_track(detected, scenar
         _with(frames, cam, truth, shifted), particles=100, settings=keypoints_alone(), smooth=False
     )
     assert _image_error(misled, cam, truth, later) > SCENARIO_BOUND
+
+
+def test_a_swap_run_is_untangled_before_tracking(detected):
+    """Frames 12-36 with the arm labels swapped: `untangled_in_time` gives back the
+    detections as they were, and `track` at the defaults runs on them (the same joints, bit
+    for bit, as tracking the untangled sequence with the untangling off)."""
+    frames, cam, truth, uv, ouv = detected
+    clean = _keypoints(uv, ouv)
+    kp = clean.copy()
+    kp[12:37, 0, [0, 1]] = kp[12:37, 0, [1, 0]]
+    seq = _with(frames, cam, truth, kp)
+    untangled = seq.untangled_in_time()
+    np.testing.assert_array_equal(untangled.keypoints[0], clean)
+    off = hjm.Settings().replace(
+        likelihood=hjm.Settings().likelihood._replace(keypoint_untangle_time=False)
+    )
+    run = dict(particles=50, smooth=False)
+    np.testing.assert_array_equal(
+        hjm.track(seq, **run).joints, hjm.track(untangled, settings=off, **run).joints
+    )
 
 
 def test_the_naive_filter_and_batches_use_keypoints_too(detected):

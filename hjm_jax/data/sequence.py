@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from hjm_jax.data.calibration import Camera, as_camera
+from hjm_jax.data.calibration import Camera, as_camera, project_points
 from hjm_jax.data.camera_files import sequence_cameras
 from hjm_jax.data.files import (
     natural_key,
@@ -25,6 +25,7 @@ from hjm_jax.data.files import (
 )
 from hjm_jax.data.keypoints import MAX_PEOPLE, from_array, view_keypoints
 from hjm_jax.data.opencv import cv2
+from hjm_jax.data.swaps import untangle_in_time
 from hjm_jax.errors import InputError
 from hjm_jax.joints import ARMS, joint_names, sides
 
@@ -279,6 +280,25 @@ class Sequence:
     def without_keypoints(self) -> Sequence:
         """The same sequence, its keypoints ignored (`--no-keypoints`)."""
         return replace(self, keypoints=None)
+
+    def untangled_in_time(self) -> Sequence:
+        """The same sequence, each view's left/right swaps of the detector untangled over
+        the whole recording (`swaps.untangle_in_time`), frame 0 anchored at the initial
+        pose's projection."""
+        if self.keypoints is None:
+            return self
+        arms = np.asarray(self.init, np.float64).reshape(-1, 3, 3)
+        out = []
+        for cam, kp in zip(self.cameras, self.keypoints, strict=True):
+            if kp is None:
+                out.append(None)
+                continue
+            anchor = np.zeros((2, 3, 3))
+            uv, visible = project_points(cam, arms)
+            anchor[: len(arms), :, :2] = uv
+            anchor[: len(arms), :, 2] = visible
+            out.append(untangle_in_time(kp, anchor).astype(np.float32))
+        return replace(self, keypoints=out)
 
     def keypoint_chunk(self, start: int, size: int) -> np.ndarray:
         """(size, V, MAX_PEOPLE, 2, 3, 3) keypoints of frames start.. (zeros past the end

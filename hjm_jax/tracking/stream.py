@@ -152,6 +152,8 @@ def drive(
     every array gains a leading batch axis, one sequence per local device. `streams`: how
     many such calls run at once (they share the host memory of the backward pass).
     """
+    if options.settings.likelihood.keypoint_untangle_time:
+        seqs = [s if s is None else s.untangled_in_time() for s in seqs]
     real = [s for s in seqs if s is not None]
     lead = real[0]
     num, views, (height, width) = len(seqs), lead.num_views, lead.padded_shape
