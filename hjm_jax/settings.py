@@ -264,6 +264,11 @@ class Proposal(NamedTuple):
             keypoints present it takes the place of `image_fraction`. A tracked shoulder
             has no sphere and no such draws (drawn on its ray at the predicted depth they
             did not pay: docs/records/2026-12-19-shoulder-keypoint-draws.md).
+        keypoint_tail, keypoint_tail_std: with one view and keypoint draws, the elbow's and
+            wrist's motion prior is a mixture: a share `keypoint_tail` of it `keypoint_tail_std`
+            mm per axis around the prediction. No particle is drawn from that tail (wide
+            draws find mirror images in depth); it weighs the keypoint draws far from the
+            prediction, which a fast limb needs (docs/records/2026-12-25-one-view-tail.md).
     """
 
     root_variance_across: float = 40.0
@@ -280,6 +285,8 @@ class Proposal(NamedTuple):
     image_grid: int = 16
     image_sharpness: float = 20.0
     keypoint_fraction: float = 0.2
+    keypoint_tail: float = 0.2
+    keypoint_tail_std: float = 20.0
 
 
 class Regions(NamedTuple):
@@ -724,6 +731,10 @@ class Settings(_Components):
             raise InputError("settings.likelihood.keypoint_lost_confidence: must be at least 0")
         if not 0 < r.width_edge < 1:
             raise InputError("settings.regions.width_edge: must be between 0 and 1")
+        if not 0 <= p.keypoint_tail < 1 or not p.keypoint_tail_std > 0:
+            raise InputError(
+                "settings.proposal.keypoint_tail: must be in [0, 1), keypoint_tail_std > 0"
+            )
         if not 0 <= p.image_fraction < 1 or not 0 <= p.keypoint_fraction < 1:
             raise InputError(
                 "settings.proposal.image_fraction and keypoint_fraction: must be in [0, 1)"

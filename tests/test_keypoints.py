@@ -16,7 +16,9 @@ from helpers import program_events, rendered_sequence, swing_motion
 
 import hjm_jax as hjm
 from hjm_jax.arm import seeding
+from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.arm.projection import stack
+from hjm_jax.arm.proposals import keypoint_mixture
 from hjm_jax.arm.terms import keypoint_density, keypoint_misses, pick_person
 from hjm_jax.data.calibration import camera_from_dict, project_points
 from hjm_jax.data.keypoints import (
@@ -33,6 +35,7 @@ from hjm_jax.joints import joint_names
 from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import complete_body
 from hjm_jax.scenes.synth import look_at
+from hjm_jax.settings import Proposal
 
 LK = hjm.Settings().likelihood
 
@@ -214,6 +217,69 @@ def test_draws_from_a_detection_lie_on_the_sphere_where_it_points():
         )
     )
     assert 4 * np.pi * radius**2 * g.mean() == pytest.approx(1.0, abs=0.1)
+
+
+def _tail_weighted(seed: int, tail: tuple[float, float], n: int = 40_000):
+    """One view's wrist on its sphere: n particles of the narrow dynamics (40 mm^2 per
+    axis), half replaced by keypoint draws (a 25 px detection at the prediction),
+    self-normalised by `keypoint_mixture`'s log-ratio with the prior's `tail`; and n direct
+    draws of that prior (narrow, or a share tail[0] of them tail[1] mm per axis; onto the
+    sphere). Returns per statistic (distance from the prediction; beyond 25 mm) the weighted
+    estimate, the direct one, and their difference in standard errors."""
+    cam = skewed_camera()
+    one = jax.tree.map(lambda a: a[0], stack([cam]))
+    centre, radius = jnp.asarray([-250.0, 0.0, 1120.0]), jnp.float32(250.0)
+    aim = np.array([0.4, -0.8, -0.45])
+    wrist = np.asarray(centre) + 250.0 * aim / np.linalg.norm(aim)
+    rng = np.random.default_rng(seed)
+    onto = jax.vmap(sphere_project, in_axes=(0, None, None))
+    mean = jnp.asarray(wrist, jnp.float32)
+    narrow = np.sqrt(40.0)
+    x = onto(mean + narrow * jnp.asarray(rng.normal(size=(n, 3)), jnp.float32), centre, radius)
+    det, _ = project_points(cam, wrist[None])
+    detection = jnp.asarray([det[0, 0], det[0, 1], 1.0], jnp.float32)
+    tril = narrow * jnp.eye(3, dtype=jnp.float32)
+    mixed, log_ratio = keypoint_mixture(
+        jax.random.PRNGKey(seed),
+        Proposal(keypoint_fraction=0.5),
+        one,
+        detection,
+        jnp.float32(25.0),
+        (centre, radius),
+        x,
+        mean[None],  # every particle's prediction alike: the mixture over them is one term
+        tril,
+        0.0,
+        tail,
+    )
+    log_ratio = np.asarray(log_ratio, np.float64)
+    w = np.exp(log_ratio - log_ratio.max())
+    w /= w.sum()
+    d = np.linalg.norm(np.asarray(mixed, np.float64) - wrist, axis=1)
+    std = np.where(rng.random(n) < tail[0], tail[1], narrow)[:, None]
+    y = onto(mean + jnp.asarray(std * rng.normal(size=(n, 3)), jnp.float32), centre, radius)
+    dy = np.linalg.norm(np.asarray(y, np.float64) - wrist, axis=1)
+    out = []
+    for f, fy in ((d, dy), (d > 25.0, dy > 25.0)):
+        f, fy = f.astype(np.float64), fy.astype(np.float64)
+        est = np.sum(w * f)
+        se = np.sqrt(np.sum(w**2 * (f - est) ** 2))
+        out.append((est, fy.mean(), (est - fy.mean()) / np.hypot(se, fy.std() / np.sqrt(n))))
+    return out
+
+
+def test_the_one_view_tail_weighs_keypoint_draws_as_its_prior_says():
+    """With one view the elbow's and wrist's prior has a tail no particle is drawn from
+    (`keypoint_tail`); the keypoint draws' weights carry it. Weighted by `keypoint_mixture`,
+    the mean distance from the prediction and the share beyond 25 mm agree with direct
+    draws of the prior within 4 standard errors on each of seeds 0-2 (measured 2026-12-25
+    over seeds 0-4: within 2.1). Without the tail in the weights the share beyond 25 mm is
+    under a fifth of the prior's (measured: 0.0004 against 0.09)."""
+    for seed in range(3):
+        for est, want, z in _tail_weighted(seed, (0.2, 20.0)):
+            assert abs(z) < 4.0, (seed, est, want)
+    beyond = _tail_weighted(0, (0.2, 20.0))[1][1]  # the tail prior's share, drawn directly
+    assert _tail_weighted(0, (0.0, 20.0))[1][0] < 0.2 * beyond
 
 
 def _person(rng, t=5):

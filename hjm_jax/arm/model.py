@@ -254,17 +254,29 @@ class ArmModel:
     def prior(self, ctx: JointContext, spread) -> Prior:
         """Joint j's motion model this frame relative to its parent (`predict` and
         `propose`'s draws before eq. (9)): its relative velocity as the mean, the narrow
-        draw's covariance and, with several views, the wide draw's beside it."""
+        draw's covariance and, where it has one, its wide component beside it
+        (`_wide_prior`)."""
         narrow = spread * self.noise_tril(ctx.j, ctx.model_state)
         mean = self._relative_mean(ctx.model_state, ctx.j)
         gain = jnp.ones((), narrow.dtype)
-        p = self.settings.proposal
-        if self.one_view or p.wide_fraction <= 0:
+        share, std = self._wide_prior()
+        if share <= 0:
             return Prior(gain, mean, narrow[None], jnp.zeros(1, narrow.dtype))
-        wide = jnp.where(self._arm_joint(ctx.j) == 0, 0.0, p.wide_fraction)
-        trils = jnp.stack([narrow, p.wide_std * jnp.eye(3, dtype=narrow.dtype)])
+        wide = jnp.where(self._arm_joint(ctx.j) == 0, 0.0, share)
+        trils = jnp.stack([narrow, std * jnp.eye(3, dtype=narrow.dtype)])
         fractions = jnp.stack([1.0 - wide, wide]).astype(narrow.dtype)
         return Prior(gain, mean, trils, jnp.log(fractions))
+
+    def _wide_prior(self) -> tuple[float, float]:
+        """(share, std mm per axis) of the elbow's and wrist's motion prior that is wide:
+        with several views the wide draws' (`wide_fraction`, `wide_std`); with one view and
+        keypoint draws the undrawn tail's (`keypoint_tail`, `keypoint_tail_std`)."""
+        p = self.settings.proposal
+        if not self.one_view:
+            return p.wide_fraction, p.wide_std
+        if self.keypoint_terms and p.keypoint_fraction > 0:
+            return p.keypoint_tail, p.keypoint_tail_std
+        return 0.0, 0.0
 
     def anchors(self):
         """A tracked shoulder is free (centre 0); an elbow below a fixed shoulder lies on
@@ -377,7 +389,10 @@ class ArmModel:
 
         def on_sphere(_):
             sphere = self._sphere(arm_joint, ctx.current)
-            return keypoint_mixture(key, p, camera, own[v], std[v], sphere, x, means, tril, wide)
+            tail = self._wide_prior() if self.one_view else (0.0, 0.0)
+            return keypoint_mixture(
+                key, p, camera, own[v], std[v], sphere, x, means, tril, wide, tail
+            )
 
         def as_drawn(_):
             return x, jnp.zeros(x.shape[0], x.dtype)

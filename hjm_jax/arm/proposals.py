@@ -76,16 +76,22 @@ def image_mixture(
     return _unless_unusable(usable, x, mixed, log_ratio)
 
 
-def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g):
+def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g, tail=(0.0, 0.0)):
     """log(prior / proposal) of points drawn from the mixture of the dynamics (with its
-    share `wide` of wide draws) and, for a share `share`, a density `log_g`."""
+    share `wide` of wide draws) and, for a share `share`, a density `log_g`. `tail`: (share,
+    std mm) of a wide component of the prior that no particle is drawn from."""
     centre, radius = sphere
     log_p = seeding.log_dynamics_density(mixed, means, centre, radius, tril)
     if wide > 0:
         wide_tril = proposal.wide_std * jnp.eye(3, dtype=mixed.dtype)
         log_w = seeding.log_dynamics_density(mixed, means, centre, radius, wide_tril)
         log_p = jnp.logaddexp(jnp.log1p(-wide) + log_p, jnp.log(wide) + log_w)
-    return _against_mixture(log_p, log_g, share)
+    log_drawn = log_p
+    if tail[0] > 0:
+        tail_tril = tail[1] * jnp.eye(3, dtype=mixed.dtype)
+        log_t = seeding.log_dynamics_density(mixed, means, centre, radius, tail_tril)
+        log_p = jnp.logaddexp(jnp.log1p(-tail[0]) + log_p, jnp.log(tail[0]) + log_t)
+    return log_p - jnp.logaddexp(jnp.log1p(-share) + log_drawn, jnp.log(share) + log_g)
 
 
 def _against_mixture(log_p, log_g, share):
@@ -111,11 +117,13 @@ def keypoint_mixture(
     means: Float[Array, "particles 3"],
     tril: Float[Array, "3 3"],
     wide: float,
+    tail: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[Float[Array, "particles 3"], Float[Array, " particles"]]:
     """The last `keypoint_fraction` of the particles `x` replaced by draws where the
     keypoint `detection` [u, v, conf] of one view says the joint is, on its bone sphere
-    (`seeding.keypoint_draw`), and every particle's log(prior / proposal) under the mixture.
-    Where the joint is not detected, `x` unchanged and zeros."""
+    (`seeding.keypoint_draw`), and every particle's log(prior / proposal) under the mixture
+    (the prior with its undrawn `tail`, `_log_ratio`). Where the joint is not detected, `x`
+    unchanged and zeros."""
     centre, radius = sphere
     num = int(round(proposal.keypoint_fraction * x.shape[0]))
     uv = detection[:2]
@@ -125,6 +133,6 @@ def keypoint_mixture(
     mixed = jnp.concatenate([x[: x.shape[0] - num], drawn], axis=0)
     log_g = seeding.keypoint_log_density(camera, uv, std_px, centre, mixed)
     share = proposal.keypoint_fraction
-    log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g)
+    log_ratio = _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g, tail)
     usable = detection[2] > 0
     return _unless_unusable(usable, x, mixed, log_ratio)
