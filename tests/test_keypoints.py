@@ -15,6 +15,7 @@ import pytest
 from helpers import program_events, rendered_sequence, swing_motion
 
 import hjm_jax as hjm
+from hjm_jax.app.dry_run import describe
 from hjm_jax.arm import seeding
 from hjm_jax.arm.kinematics import sphere_project
 from hjm_jax.arm.projection import stack
@@ -36,6 +37,7 @@ from hjm_jax.scenes import detector
 from hjm_jax.scenes.render import complete_body
 from hjm_jax.scenes.synth import look_at
 from hjm_jax.settings import Proposal
+from hjm_jax.tracking.options import resolve
 
 LK = hjm.Settings().likelihood
 
@@ -528,7 +530,8 @@ def test_swaps_misses_and_a_second_person_do_not_pull_the_track(detected, scenar
 
 def test_a_swap_run_is_untangled_before_tracking(detected):
     """Frames 12-36 with the arm labels swapped: `untangled_in_time` gives back the
-    detections as they were, and `track` at the defaults runs on them (the same joints, bit
+    detections as they were (`--dry-run` says how many frames it puts right), and `track`
+    at the defaults runs on them (the same joints, bit
     for bit, as tracking the untangled sequence with the untangling off)."""
     frames, cam, truth, uv, ouv = detected
     clean = _keypoints(uv, ouv)
@@ -537,6 +540,8 @@ def test_a_swap_run_is_untangled_before_tracking(detected):
     seq = _with(frames, cam, truth, kp)
     untangled = seq.untangled_in_time()
     np.testing.assert_array_equal(untangled.keypoints[0], clean)
+    assert "arms' labels swapped in 25 frames" in describe(seq, resolve())
+    assert "swapped in" not in describe(untangled, resolve())
     off = hjm.Settings().replace(
         likelihood=hjm.Settings().likelihood._replace(keypoint_untangle_time=False)
     )

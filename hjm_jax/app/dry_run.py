@@ -17,6 +17,8 @@ def describe(seq, options: RunOptions) -> str:
         + (", with truth" if seq.truth is not None else "")
     ]
     shoulder = np.asarray(seq.init[0], float)
+    untangle = options.settings.likelihood.keypoint_untangle_time
+    untangled = seq.untangled_in_time() if untangle else seq
     for i, (view, cam) in enumerate(zip(seq.views, seq.cameras, strict=True)):
         w, h = cam.size
         depth = float(to_camera_frame(cam, shoulder)[2])
@@ -25,6 +27,9 @@ def describe(seq, options: RunOptions) -> str:
         if kp is not None:
             share = (kp[:, :, 0, :, 2] > 0).any(axis=1).mean(axis=0)  # per joint, any person
             seen = "keypoints " + "/".join(f"{100 * s:.0f}" for s in share) + " % detected"
+            changed = np.any(untangled.keypoints[i] != kp, axis=(1, 2, 3, 4)).sum()
+            if changed:
+                seen += f", arms' labels swapped in {changed} frames (put right before tracking)"
         lines.append(
             f"#   view {i}: {view.name}, {w}x{h} px, fx {cam.K[0, 0]:.1f}, "
             f"shoulder {depth:.0f} mm in front of the camera, {seen}"
