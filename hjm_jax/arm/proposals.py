@@ -91,12 +91,13 @@ def _log_ratio(proposal, mixed, means, sphere, tril, wide, share, log_g, tail=(0
         tail_tril = tail[1] * jnp.eye(3, dtype=mixed.dtype)
         log_t = seeding.log_dynamics_density(mixed, means, centre, radius, tail_tril)
         log_p = jnp.logaddexp(jnp.log1p(-tail[0]) + log_p, jnp.log(tail[0]) + log_t)
+    return _against_mixture(log_p, log_drawn, log_g, share)
+
+
+def _against_mixture(log_p, log_drawn, log_g, share):
+    """log(p / q) for q the mixture of the dynamics' draws (density `log_drawn`) and, for a
+    share `share`, a density g."""
     return log_p - jnp.logaddexp(jnp.log1p(-share) + log_drawn, jnp.log(share) + log_g)
-
-
-def _against_mixture(log_p, log_g, share):
-    """log(p / q) for q the mixture of p and, for a share `share`, a density g."""
-    return log_p - jnp.logaddexp(jnp.log1p(-share) + log_p, jnp.log(share) + log_g)
 
 
 def _unless_unusable(usable, x, mixed, log_ratio):
